@@ -1,16 +1,21 @@
 """`monst3r-jax eval`: run / evaluate a benchmark sequence by sequence, resumably, and write tables.
 
-    monst3r-jax eval --benchmark NAME --data ROOT --output DIR [--weights W] [--synthetic]
+    monst3r-jax eval --benchmark NAME --data ROOT --output DIR [--weights W] [--frames N] [--solver lm|adam]
 
 * Real benchmarks (sintel_pose, tum_pose, scannet_pose, bonn_pose, sintel_depth, bonn_depth, kitti_depth,
-  nyu_depth, davis): ROOT is the dataset folder of the official data/ tree (e.g. data/sintel). For each
-  sequence, DIR/<seq>/ must hold the reconstruction (pred_traj.txt, frame_XXXX.npy); if it does not, the
-  reconstruction is run through ``monst3r_jax.pipeline.reconstruct`` (needs --weights).
-* ``--benchmark synthetic``: ROOT holds scene folders with gt.npz (the shared synthetic bench, e.g.
-  ../shared/bench/scenes); DIR/<scene>/ holds the outputs. Missing outputs are reconstructed from the scene's
-  rgb/ frames, or with --synthetic from its simulated network predictions (pred.npz) instead of the network.
-A sequence whose DIR/<seq>/metrics.json exists is skipped (use --overwrite to recompute).
-Tables: DIR/table_<benchmark>_<kind>.md/.json.
+  davis): ROOT is the dataset folder of the official data/ tree (e.g. data/sintel). For each sequence,
+  DIR/<seq>/ holds the official output folder (pred_traj.txt, frame_XXXX.npy, ...). Missing ones are
+  reconstructed with ``monst3r_jax.pipeline.reconstruct`` (needs --weights; the model is loaded once) on the
+  benchmark's frames, loaded as the official eval does (512, cropped unless the benchmark uses --no_crop),
+  with the eval-script settings (flow threshold 20, KITTI's flow/translation weights, DAVIS' graph).
+  Pose metrics also go to DIR/<seq>_eval_metric.txt in the official format.
+* ``--benchmark synthetic``: ROOT is the shared bench's scenes folder (e.g. ../shared/bench/scenes). Each
+  scene is exported to a saved-pairs file with the bench's tools/export_pairs.py (without --flow, so the
+  alignment computes its own DIS flow, as the official run did; cached in DIR/_pairs/), aligned with
+  ``monst3r_jax.align.api.global_align`` (--solver lm by default, or adam), written to DIR/<scene>/ and
+  compared with the official optimiser's results stored in the bench (DIR/table_synthetic_vs_official.md).
+A sequence whose DIR/<seq>/metrics.json exists with the same settings (frames, size, solver, ...) is
+skipped (--overwrite recomputes the metrics of existing predictions). Tables: DIR/table_<benchmark>_<kind>.md/.json.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 # does not import numpy/scipy; a test checks they agree)
 BENCHMARK_NAMES = ("bonn_depth", "bonn_pose", "davis", "kitti_depth", "nyu_depth", "scannet_pose", "sintel_depth",
                    "sintel_pose", "tum_pose", "synthetic")
+EVAL_FLOW_LOSS_THRE = 20.0  # the eval scripts' value (the demo uses 25), PIPELINE §5.1
 
 
 def add_parser(sub):
@@ -29,79 +35,155 @@ def add_parser(sub):
     p.add_argument("--data", required=True, help="dataset root (see `monst3r-jax eval -h`)")
     p.add_argument("--output", required=True, help="output folder: one sub-folder per sequence + tables")
     p.add_argument("--weights", default=None, help="checkpoint for reconstructions that are missing")
-    p.add_argument("--synthetic", action="store_true",
-                   help="synthetic bench: reconstruct from the simulated predictions pred.npz, not the network")
     p.add_argument("--seq", action="append", default=None, help="evaluate only this sequence (repeatable)")
+    p.add_argument("--frames", type=int, default=0, help="only the first N frames of each sequence (0: all)")
+    p.add_argument("--size", type=int, default=512, choices=(224, 512), help="network input size")
+    p.add_argument("--solver", choices=("lm", "adam"), default=None,
+                   help="global alignment solver (default lm; adam = the paper's loop)")
+    p.add_argument("--niter", type=int, default=300, help="Adam iterations (also sets the flow-term start)")
+    p.add_argument("--lm-iters", type=int, default=None, help="cap on LM iterations")
+    p.add_argument("--batch-size", type=int, default=16, help="network batch size")
     p.add_argument("--overwrite", action="store_true", help="recompute metrics even if metrics.json exists")
     p.add_argument("--official-quat-quirk", action="store_true",
                    help="TUM/Bonn: misread GT quaternions as the official code does (changes RPE only)")
     return p
 
 
-def _reconstructor(weights, extra: dict):
-    """A callable(seq_out, images=..., **opts) running the pipeline, imported lazily."""
+class _NetworkReconstructor:
+    """Runs the pipeline on one sequence's frames into its output folder; loads the model once, lazily."""
 
-    def call(seq_out, **kwargs):
+    def __init__(self, args):
+        self.args = args
+        self._model = None
+
+    def model(self):
         from monst3r_jax.cli import UserError
 
+        if self._model is None:
+            if self.args.weights is None:
+                raise UserError("predictions are missing: pass --weights to reconstruct them")
+            from monst3r_jax.io.checkpoint import load_model
+
+            self._model = load_model(self.args.weights)
+        return self._model
+
+    def __call__(self, seq_out: Path, images: list, run: dict) -> None:
+        from monst3r_jax.cli import UserError
+
+        if self.args.benchmark == "nyu_depth":
+            # the official NYU protocol (depth = mean of pred1 over the duplicated pair) is not wired to the pipeline
+            raise UserError(f"nyu_depth: reconstruction is not supported yet; put frame_0000.npy into {seq_out}")
         try:
-            from monst3r_jax.pipeline import reconstruct
+            from monst3r_jax.pipeline import PipelineConfig, reconstruct
         except ImportError as e:
             raise UserError(
                 f"the reconstruction pipeline (monst3r_jax.pipeline.reconstruct) is not available ({e}); "
                 f"put pred_traj.txt and frame_XXXX.npy into {seq_out} and rerun to evaluate them"
             ) from None
-        if weights is None and not kwargs.get("synthetic_predictions"):
-            raise UserError(f"predictions missing in {seq_out}: pass --weights to reconstruct them")
-        Path(seq_out).mkdir(parents=True, exist_ok=True)
-        return reconstruct(output_dir=Path(seq_out), weights=weights, **{**extra, **kwargs})
+        from monst3r_jax.align.config import AlignConfig
+        from monst3r_jax.eval.runner import load_eval_frames
+        from monst3r_jax.outputs import write_output_folder
 
-    return call
+        a = self.args
+        model, params = self.model()
+        frames = load_eval_frames(images, size=a.size, crop=not run.get("no_crop", False))
+        align = AlignConfig(niter=a.niter, flow_loss_thre=EVAL_FLOW_LOSS_THRE,
+                            flow_loss_weight=run.get("flow_loss_weight", 0.01),
+                            translation_weight=run.get("translation_weight", 1.0))
+        cfg = PipelineConfig(size=a.size, num_frames=len(images), scene_graph=run.get("scene_graph",
+                             "swinstride-5-noncyclic"), batch_size=a.batch_size, solver=a.solver, align=align,
+                             lm_iters=a.lm_iters, progress=False)
+        rec = reconstruct(frames, model, params, cfg)
+        write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
+
+
+def _settings(args, **extra) -> dict:
+    return {"frames": args.frames, "solver": args.solver or "lm", "niter": args.niter, "lm_iters": args.lm_iters,
+            **extra}
 
 
 def _synthetic_items(args, out: Path):
-    from monst3r_jax.eval.runner import SYNTHETIC_DEPTH, load_synthetic_gt, synthetic_scenes
+    from monst3r_jax.eval.runner import (
+        SYNTHETIC_DEPTH,
+        EvalItem,
+        align_pairs_to_folder,
+        export_scene_pairs,
+        load_synthetic_gt,
+        synthetic_scenes,
+    )
 
     for scene in synthetic_scenes(args.data):
         if args.seq and scene.name not in args.seq:
             continue
         c2w, depth = load_synthetic_gt(scene)
-        recon = {"images": sorted((scene / "rgb").glob("*.png"))}
-        if args.synthetic:
-            recon["synthetic_predictions"] = scene / "pred.npz"
-        yield scene.name, out / scene.name, c2w, (lambda d=depth: d), SYNTHETIC_DEPTH, recon
+        n = min(args.frames, len(c2w)) if args.frames else len(c2w)
+        seq_out = out / scene.name
+        pairs = out / "_pairs" / f"{scene.name}_N{n}.npz"
+
+        def recon(scene=scene, seq_out=seq_out, pairs=pairs, n=n, full=len(c2w)):
+            export_scene_pairs(scene, pairs, frames=n if n < full else 0)
+            align_pairs_to_folder(pairs, seq_out, solver=args.solver or "lm", niter=args.niter,
+                                  lm_iters=args.lm_iters)
+
+        yield EvalItem(scene.name, seq_out, c2w[:n], (lambda d=depth[:n]: d), SYNTHETIC_DEPTH, recon,
+                       _settings(args, frames=n))
 
 
-def _benchmark_items(args, out: Path):
+def _benchmark_items(args, out: Path, recon: _NetworkReconstructor):
     from monst3r_jax.eval.benchmarks import BENCHMARKS, load_benchmark
+    from monst3r_jax.eval.runner import EvalItem
 
     spec = BENCHMARKS[args.benchmark]
     kw = {}
     if args.benchmark in ("tum_pose", "bonn_pose", "bonn_depth"):
         kw["official_quat_quirk"] = args.official_quat_quirk
+    run = {**spec["run"]}
     for s in load_benchmark(args.benchmark, args.data, **kw):
         if args.seq and s.name not in args.seq:
             continue
-        gt_c2w = s.gt_c2w if spec["task"] == "pose" else None
-        loader = s.load_gt_depth if spec["task"] in ("depth", "single_depth") else None
+        n = min(args.frames, len(s.images)) if args.frames else len(s.images)
+        images = s.images[:n]
+        gt_c2w = s.gt_c2w[:n] if spec["task"] == "pose" else None
+        loader = None
+        if spec["task"] in ("depth", "single_depth"):
+            loader = (lambda s=s, n=n: s.load_gt_depth()[:n])
         protocols = {spec["depth"]["align"]: spec["depth"]} if loader is not None else None
-        recon = {"images": s.images, **s.extra}
-        yield s.name, out / s.name, gt_c2w, loader, protocols, recon
+        r = {**run, **s.extra}
+        yield EvalItem(s.name, out / s.name, gt_c2w, loader, protocols,
+                       (lambda o=out / s.name, im=images, r=r: recon(o, im, r)),
+                       _settings(args, frames=n, size=args.size, **r))
+
+
+def _synthetic_comparison(args, out: Path, results: dict) -> str:
+    from monst3r_jax.eval.runner import read_run_info
+    from monst3r_jax.eval.table import load_official_synthetic, synthetic_row, write_synthetic_table
+
+    ours = {n: synthetic_row(m, read_run_info(out / n)) for n, m in results.items()}
+    official = {n: load_official_synthetic(args.data, n) for n in results}
+    frames = {n: m.get("settings", {}).get("frames") for n, m in results.items()}
+    note = ""
+    short = sorted(n for n in results if official[n] and official[n].get("frames") not in (None, frames[n]))
+    if short:
+        note = (f"Ours on the first {', '.join(str(frames[n]) for n in short)} frames of {', '.join(short)}; "
+                "the official rows are the full scenes (not comparable).")
+    solver = args.solver or "lm"
+    label = f"ours ({solver}" + (f", {args.niter} it)" if solver == "adam" else ")")
+    return write_synthetic_table(out, ours, official, label=label, note=note)[0]
 
 
 def run(args) -> int:
-    from monst3r_jax.eval.benchmarks import BENCHMARKS
     from monst3r_jax.eval.runner import evaluate_sequences
     from monst3r_jax.eval.table import write_table
 
+    if args.frames < 0 or args.frames == 1:
+        raise ValueError(f"--frames must be 0 (all) or >= 2, got {args.frames}")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     if args.benchmark == "synthetic":
-        items, run_opts = _synthetic_items(args, out), {}
+        items = _synthetic_items(args, out)
     else:
-        items, run_opts = _benchmark_items(args, out), BENCHMARKS[args.benchmark]["run"]
-    results = evaluate_sequences(items, out, reconstruct_fn=_reconstructor(args.weights, run_opts),
-                                 overwrite=args.overwrite)
+        items = _benchmark_items(args, out, _NetworkReconstructor(args))
+    results = evaluate_sequences(items, out, overwrite=args.overwrite)
     if not results:
         print("no sequences evaluated")
         return 1
@@ -112,4 +194,6 @@ def run(args) -> int:
     for proto in protos:
         depth = {n: m["depth"][proto] for n, m in results.items() if proto in m.get("depth", {})}
         print(write_table(out, args.benchmark, "depth", depth, stem=f"table_{args.benchmark}_depth_{proto}")[0])
+    if args.benchmark == "synthetic":
+        print(_synthetic_comparison(args, out, results))
     return 0

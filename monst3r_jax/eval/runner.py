@@ -2,7 +2,8 @@
 one sequence at a time, resumably (a sequence whose ``metrics.json`` exists is not recomputed).
 
 Output folder layout per sequence (PIPELINE §6): ``pred_traj.txt`` (t x y z qw qx qy qz, cam-to-world),
-``frame_XXXX.npy`` (H,W) float32 z-depth. Metrics go to ``<seq_out>/metrics.json``.
+``frame_XXXX.npy`` (H,W) float32 z-depth. Metrics go to ``<seq_out>/metrics.json``; pose metrics also to
+``<output>/<seq>_eval_metric.txt`` in the official format (parsed by the official ``process_directory``).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +88,48 @@ def has_predictions(seq_out, need_pose: bool, need_depth: bool) -> bool:
     return ok
 
 
+def load_eval_frames(paths, size: int = 512, crop: bool = True):
+    """Benchmark frames as the official eval loads them -> `monst3r_jax.images.Frames`.
+
+    crop=True is the demo's resize + centre crop; crop=False (``--no_crop``) resizes the long side the same
+    way and then resizes (LANCZOS) to the multiple-of-16 size instead of cropping (square at 224), which
+    keeps the whole field of view and changes the aspect ratio slightly.
+    """
+    import PIL.Image
+    import PIL.ImageOps
+
+    from monst3r_jax.images import Frames, InputError, _resize_long_side, load_frames
+
+    paths = [Path(p) for p in paths]
+    if crop:
+        return load_frames(paths, size=size)
+    out, sizes = [], []
+    for p in paths:
+        try:
+            img = PIL.ImageOps.exif_transpose(PIL.Image.open(p)).convert("RGB")
+        except (OSError, SyntaxError) as e:
+            raise InputError(f"cannot read image {p}: {e}") from None
+        w1, h1 = img.size
+        sizes.append((w1, h1))
+        img = _resize_long_side(img, round(size * max(w1 / h1, h1 / w1)) if size == 224 else size)
+        cx, cy = img.size[0] // 2, img.size[1] // 2
+        if size == 224:
+            new = (2 * min(cx, cy),) * 2
+        else:
+            halfw = ((2 * cx) // 16) * 8
+            # the official no-crop path crashes on square frames (float half height); use the crop's 3/4 rule
+            halfh = 3 * halfw // 4 if img.size[0] == img.size[1] else ((2 * cy) // 16) * 8
+            new = (2 * halfw, 2 * halfh)
+        if min(new) < 16:
+            raise InputError(f"image {p} ({w1}x{h1} px) is too small for size {size}")
+        out.append(np.asarray(img.resize(new, PIL.Image.LANCZOS)))
+    if len({a.shape for a in out}) > 1:
+        raise InputError(f"frames of {paths[0].parent} have different sizes after resizing")
+    if len(out) == 1:
+        out, sizes, paths = out * 2, sizes * 2, paths * 2
+    return Frames(images=np.stack(out), names=[str(p) for p in paths], original_sizes=sizes)
+
+
 def synthetic_scenes(data_root) -> list[Path]:
     """Scene folders (with gt.npz) under the synthetic bench root (e.g. ../shared/bench/scenes)."""
     root = Path(data_root)
@@ -111,35 +155,133 @@ def load_synthetic_gt(scene_dir) -> tuple[np.ndarray, np.ndarray]:
         return g["c2w"].astype(np.float64), g["depth"].astype(np.float32)
 
 
-def evaluate_sequences(items, output: Path, reconstruct_fn: Callable | None = None, overwrite: bool = False,
-                       log=print) -> dict[str, dict]:
-    """Resumable per-sequence loop.
+@dataclass
+class EvalItem:
+    """One sequence to evaluate.
 
-    items: iterable of (name, seq_out, gt_c2w | None, gt_depth_loader | None, depth_protocols, recon_kwargs).
-    reconstruct_fn(seq_out, **recon_kwargs) is called when predictions are missing (None -> error).
-    Returns {name: metrics}.
+    reconstruct: zero-argument callable writing the predictions into seq_out (None: they must exist).
+    settings: what the predictions depend on (frames, solver, ...); stored in metrics.json, and a stored
+    run with other settings is not reused.
     """
+
+    name: str
+    seq_out: Path
+    gt_c2w: np.ndarray | None = None  # (N,4,4) camera-to-world
+    depth_loader: Callable[[], np.ndarray] | None = None  # -> (N,H,W) GT depth
+    depth_protocols: dict | None = None  # {name: depth_metrics kwargs}
+    reconstruct: Callable[[], None] | None = None
+    settings: dict = field(default_factory=dict)
+
+
+def evaluate_sequences(items, output, overwrite: bool = False, log=print) -> dict[str, dict]:
+    """Resumable per-sequence loop over `EvalItem`s -> {name: metrics}.
+
+    A sequence whose metrics.json exists (with the same settings) is skipped; one whose predictions are
+    missing is reconstructed. Pose metrics also go to ``output/{seq}_eval_metric.txt`` (the official file).
+    """
+    output = Path(output)
     results = {}
-    for name, seq_out, gt_c2w, depth_loader, protocols, recon_kwargs in items:
-        seq_out = Path(seq_out)
+    for it in items:
+        seq_out = Path(it.seq_out)
         cached = None if overwrite else read_metrics(seq_out)
-        if cached is not None:
-            log(f"[{name}] metrics exist, skipping ({seq_out / METRICS_FILE})")
-            results[name] = cached
+        if cached is not None and cached.get("settings", {}) == _jsonable(it.settings):
+            log(f"[{it.name}] metrics exist, skipping ({seq_out / METRICS_FILE})")
+            results[it.name] = cached
             continue
-        need_pose = gt_c2w is not None or depth_loader is None  # no GT at all (DAVIS): still reconstruct
-        if not has_predictions(seq_out, need_pose, depth_loader is not None):
-            if reconstruct_fn is None:
-                raise FileNotFoundError(f"[{name}] no predictions in {seq_out} and no reconstruction available")
-            log(f"[{name}] reconstructing into {seq_out}")
-            reconstruct_fn(seq_out, **recon_kwargs)
-        gt_depth = depth_loader() if depth_loader is not None else None
-        m = evaluate_output(seq_out, gt_c2w, gt_depth, protocols)
-        m["sequence"] = name
+        stale = cached is not None  # finished with other settings: the predictions are stale too
+        need_pose = it.gt_c2w is not None or it.depth_loader is None  # no GT at all (DAVIS): still reconstruct
+        have = has_predictions(seq_out, need_pose, it.depth_loader is not None)
+        if it.reconstruct is not None and (stale or not have):
+            log(f"[{it.name}] reconstructing into {seq_out}")
+            it.reconstruct()
+        elif not have:
+            raise FileNotFoundError(f"[{it.name}] no predictions in {seq_out} and no reconstruction available")
+        gt_depth = it.depth_loader() if it.depth_loader is not None else None
+        m = evaluate_output(seq_out, it.gt_c2w, gt_depth, it.depth_protocols)
+        m["sequence"] = it.name
+        m["settings"] = _jsonable(it.settings)
+        if it.gt_c2w is not None:
+            write_eval_metric_txt(output / f"{it.name}{EVAL_METRIC_SUFFIX}", it.name, load_pred_traj(seq_out),
+                                  it.gt_c2w)
         write_metrics(seq_out, m)
-        results[name] = m
-        log(f"[{name}] " + _summary(m))
+        results[it.name] = m
+        log(f"[{it.name}] " + _summary(m))
     return results
+
+
+def _jsonable(d: dict) -> dict:
+    return json.loads(json.dumps(d, default=str))
+
+
+# ----------------------------------------------------------------------------- official per-sequence file
+# `{seq}_eval_metric.txt` as the official pose evaluation leaves it in the run folder: "Seq: <name> " and an
+# empty line, then evo's printout (title lines, empty line, one "name<TAB>value" line per statistic, the names
+# right-aligned to 10 characters, sorted, 6 decimals) of APE translation, RPE rotation (deg), RPE translation.
+EVAL_METRIC_SUFFIX = "_eval_metric.txt"
+_SIM3 = "(with Sim(3) Umeyama alignment)"
+EVAL_METRIC_BLOCKS = (  # (key in the parsed dict, evo title lines)
+    ("ate", ("APE w.r.t. translation part (m)", _SIM3)),
+    ("rpe_rot", ("RPE w.r.t. rotation angle in degrees (deg)", "for delta = 1 (frames) using all pairs", _SIM3)),
+    ("rpe_trans", ("RPE w.r.t. translation part (m)", "for delta = 1 (frames) using all pairs", _SIM3)),
+)
+STAT_NAMES = ("max", "mean", "median", "min", "rmse", "sse", "std")
+
+
+def error_stats(err: np.ndarray) -> dict[str, float]:
+    """evo's statistics of an error vector: rmse, mean, median, std (population), min, max, sse."""
+    e = np.asarray(err, np.float64)
+    return {"max": float(e.max()), "mean": float(e.mean()), "median": float(np.median(e)), "min": float(e.min()),
+            "rmse": float(np.sqrt(np.mean(e**2))), "sse": float(np.sum(e**2)), "std": float(e.std())}
+
+
+def pose_error_stats(pred_c2w: np.ndarray, gt_c2w: np.ndarray) -> dict[str, dict[str, float]]:
+    """{'ate'|'rpe_rot'|'rpe_trans': error_stats} with the protocol of `pose_metrics` (Sim(3), delta 1)."""
+    import warnings
+
+    from monst3r_jax.eval.pose import DegenerateAlignmentWarning, align_trajectory, rpe_errors
+
+    with warnings.catch_warnings():  # pose_metrics has already warned about a degenerate trajectory
+        warnings.simplefilter("ignore", DegenerateAlignmentWarning)
+        aligned, _, _ = align_trajectory(pred_c2w, gt_c2w)
+    gt = np.asarray(gt_c2w, np.float64)
+    ate = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=-1)
+    et, er = rpe_errors(aligned, gt, 1)
+    return {"ate": error_stats(ate), "rpe_rot": error_stats(er), "rpe_trans": error_stats(et)}
+
+
+def format_eval_metric(seq: str, stats: dict[str, dict[str, float]]) -> str:
+    text = f"Seq: {seq} \n\n"
+    for key, title in EVAL_METRIC_BLOCKS:
+        text += "\n".join(title) + "\n\n"
+        text += "".join(f"{name:>10}\t{stats[key][name]:.6f}\n" for name in STAT_NAMES)
+    return text
+
+
+def write_eval_metric_txt(path, seq: str, pred_c2w: np.ndarray, gt_c2w: np.ndarray) -> None:
+    atomic_write_text(path, format_eval_metric(seq, pose_error_stats(pred_c2w, gt_c2w)))
+
+
+def read_eval_metric_txt(path) -> dict:
+    """Parse an official (or our) ``{seq}_eval_metric.txt`` -> {'seq': str, 'ate'|'rpe_rot'|'rpe_trans': stats}."""
+    path = Path(path)
+    lines = path.read_text().splitlines()
+    if not lines or not lines[0].startswith("Seq: "):
+        raise ValueError(f"{path}: not an eval_metric file (first line must start with 'Seq: ')")
+    out: dict = {"seq": lines[0][5:].strip()}
+    key = None
+    titles = {t[0]: k for k, t in EVAL_METRIC_BLOCKS}
+    for line in lines[1:]:
+        if line in titles:
+            key = titles[line]
+            out[key] = {}
+            continue
+        f = line.split("\t")
+        if key is not None and len(f) == 2 and f[0].strip() in STAT_NAMES:
+            out[key][f[0].strip()] = float(f[1])
+    missing = [k for k, _ in EVAL_METRIC_BLOCKS if k not in out or "rmse" not in out[k]]
+    if missing:
+        raise ValueError(f"{path}: no rmse found for {missing}")
+    return out
 
 
 def _summary(m: dict) -> str:
@@ -150,3 +292,71 @@ def _summary(m: dict) -> str:
     for name, d in m.get("depth", {}).items():
         parts.append(f"{name}: AbsRel {d['abs_rel']:.4f} d1 {d['delta_1_25']:.4f}")
     return "; ".join(parts)
+
+
+# ----------------------------------------------------------------------------- synthetic bench
+RUN_FILE = "run.json"  # per-scene wall time / peak RSS / solver of our run
+
+
+def export_script(data_root) -> Path:
+    """The bench's ``tools/export_pairs.py`` next to the scenes folder (ROOT = bench/scenes or bench)."""
+    root = Path(data_root).resolve()
+    for cand in (root / "tools", root.parent / "tools", root.parent.parent / "tools"):
+        if (cand / "export_pairs.py").is_file():
+            return cand / "export_pairs.py"
+    raise FileNotFoundError(f"synthetic bench: tools/export_pairs.py not found next to {root}")
+
+
+def export_scene_pairs(scene_dir, out_npz, frames: int = 0, script=None) -> Path:
+    """Saved-pairs file of a bench scene via ``export_pairs.py SCENE OUT [--frames N]`` (no --flow: the
+    alignment computes its own DIS flow, as the official run did). Cached: an existing file is reused."""
+    import os
+    import subprocess
+    import sys
+
+    out_npz = Path(out_npz)
+    if out_npz.is_file():
+        return out_npz
+    script = Path(script) if script else export_script(Path(scene_dir).parent)
+    out_npz.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_npz.with_name(f".{out_npz.stem}.{os.getpid()}.tmp.npz")  # .npz so np.savez keeps the name
+    cmd = [sys.executable, str(script), str(scene_dir), str(tmp)] + (["--frames", str(frames)] if frames else [])
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        last = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["(no output)"]
+        raise RuntimeError(f"{script} failed on {scene_dir} (exit {r.returncode}): {last[0]}")
+    os.replace(tmp, out_npz)
+    return out_npz
+
+
+def align_pairs_to_folder(pairs_path, seq_out, solver: str = "lm", niter: int = 300, lm_iters: int | None = None,
+                          progress: bool = False) -> dict:
+    """`global_align` on a saved-pairs file -> official output folder in seq_out + ``run.json``
+    (wall_s: load + alignment + writing, peak_rss_mb of this process so far, per-stage timings)."""
+    import time
+
+    from monst3r_jax.align.api import global_align
+    from monst3r_jax.align.config import AlignConfig
+    from monst3r_jax.align.pairs_io import load_pairs
+    from monst3r_jax.outputs import Reconstruction, write_output_folder
+    from monst3r_jax.utils import peak_rss_mb
+
+    t0 = time.perf_counter()
+    pairs = load_pairs(pairs_path)
+    res = global_align(pairs, AlignConfig(niter=niter), solver=solver, lm_iters=lm_iters, progress=progress)
+    rec = Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
+                         conf=res.conf, init_conf=res.init_conf, dynamic_masks=res.dynamic_masks, pts3d=res.pts3d,
+                         meta={"pairs": pairs.n_edges, "solver": solver})
+    write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
+    info = {"solver": solver, "niter": niter, "lm_iters": lm_iters, "frames": pairs.n_frames, "edges": pairs.n_edges,
+            "wall_s": time.perf_counter() - t0, "peak_rss_mb": peak_rss_mb(),
+            "timings_s": {k: float(v) for k, v in res.timings.items()},
+            "focal_mean": float(np.mean(res.focals)), "objective": res.losses["total"]}
+    atomic_write_text(Path(seq_out) / RUN_FILE, json.dumps(info, indent=1) + "\n")
+    return info
+
+
+def read_run_info(seq_out) -> dict:
+    p = Path(seq_out) / RUN_FILE
+    return json.loads(p.read_text()) if p.is_file() else {}

@@ -1,7 +1,6 @@
 """`monst3r-jax eval --benchmark synthetic` on output folders written from the GT with known perturbations."""
 
 import json
-import sys
 
 import numpy as np
 import pytest
@@ -74,12 +73,30 @@ def test_synthetic_benchmark_cli(tmp_path, capsys, monkeypatch):
     assert "skipping" in capsys.readouterr().out
     assert (out / SCENE / "metrics.json").stat().st_mtime_ns == before
 
-    # a scene without outputs and no pipeline: clear error, exit code 2
-    monkeypatch.setitem(sys.modules, "monst3r_jax.pipeline", None)
-    rc = main(["eval", "--benchmark", "synthetic", "--data", str(scenes), "--output", str(tmp_path / "empty"),
-               "--seq", SCENE, "--weights", "w.safetensors"])
+    # other settings (here --frames) do not reuse the finished run: the scene is redone (here: the export
+    # tool is missing, so the run fails with a one-line error naming it, exit code 2)
+    capsys.readouterr()
+    lone = tmp_path / "lone" / "scenes"
+    lone.mkdir(parents=True)
+    (lone / SCENE).symlink_to(scenes / SCENE)
+    out2 = tmp_path / "out2"
+    (out2 / SCENE).mkdir(parents=True)
+    _write_outputs(out2 / SCENE, c2w, depth)
+    args2 = ["eval", "--benchmark", "synthetic", "--data", str(lone), "--output", str(out2)]
+    assert main(args2) == 0
+    assert main(args2 + ["--frames", "8"]) == 2
+    assert "tools/export_pairs.py not found" in capsys.readouterr().err
+
+
+def test_real_benchmark_without_weights_is_a_clear_error(tmp_path, capsys):
+    seq = tmp_path / "tum" / "walking"
+    (seq / "rgb_90").mkdir(parents=True)
+    for i in range(3):
+        (seq / "rgb_90" / f"{i}.png").write_bytes(b"")
+    (seq / "groundtruth_90.txt").write_text("".join(f"{i} 0 0 {i} 0 0 0 1\n" for i in range(3)))
+    rc = main(["eval", "--benchmark", "tum_pose", "--data", str(tmp_path / "tum"), "--output", str(tmp_path / "o")])
     assert rc == 2
-    assert "(monst3r_jax.pipeline.reconstruct) is not available" in capsys.readouterr().err
+    assert "pass --weights" in capsys.readouterr().err
 
 
 def test_cli_benchmark_names_match_registry():
@@ -153,3 +170,40 @@ def test_real_benchmark_paths_on_fake_trees(tmp_path):
     d = json.loads((out / "metrics.json").read_text())["depth"]["lad2"]
     assert d["valid_pixels"] == 2 * 4 * 6 - 2
     assert d["abs_rel"] < 1e-6 and d["scale"] == pytest.approx(2.0, rel=1e-6)
+
+
+def test_depth_benchmark_reconstruction_contract(tmp_path, monkeypatch, capsys):
+    """sintel_depth through the CLI with the reconstruction replaced by a stub: the stub gets the first
+    --frames images and the benchmark's run options (no_crop), the GT is cut to the same frames, and a
+    finished sequence is redone only when the settings change."""
+    from monst3r_jax.commands import eval as ev
+    from monst3r_jax.eval import gt_io
+
+    root = tmp_path / "sintel"
+    gt = 1.0 + np.arange(5 * 3 * 4, dtype=np.float32).reshape(5, 3, 4)
+    for i in range(5):
+        img = root / "training" / "final" / "market_2" / f"frame_{i + 1:04d}.png"
+        img.parent.mkdir(parents=True, exist_ok=True)
+        img.write_bytes(b"")
+        d = root / "training" / "depth" / "market_2" / f"frame_{i + 1:04d}.dpt"
+        d.parent.mkdir(parents=True, exist_ok=True)
+        gt_io.write_sintel_dpt(d, gt[i])
+    calls = []
+
+    def fake(self, seq_out, images, run):
+        calls.append(([p.name for p in images], run))
+        seq_out.mkdir(parents=True, exist_ok=True)
+        for i in range(len(images)):
+            np.save(seq_out / f"frame_{i:04d}.npy", gt[i] / 3.0)  # exact up to scale
+
+    monkeypatch.setattr(ev._NetworkReconstructor, "__call__", fake)
+    out = tmp_path / "out"
+    argv = ["eval", "--benchmark", "sintel_depth", "--data", str(root), "--output", str(out), "--frames", "3"]
+    assert main(argv) == 0
+    assert calls == [(["frame_0001.png", "frame_0002.png", "frame_0003.png"], {"no_crop": True, "full_seq": True})]
+    d = json.loads((out / "market_2" / "metrics.json").read_text())["depth"]["lad2"]
+    assert d["valid_pixels"] == 3 * 3 * 4 and d["abs_rel"] < 1e-4
+    assert not list(out.glob("*_eval_metric.txt"))  # depth benchmark: no pose file
+    assert main(argv) == 0 and len(calls) == 1  # finished: skipped
+    assert main(argv[:-1] + ["4"]) == 0 and len(calls) == 2 and len(calls[1][0]) == 4  # other --frames: redone
+    assert json.loads((out / "market_2" / "metrics.json").read_text())["depth"]["lad2"]["valid_pixels"] == 4 * 12
