@@ -1,11 +1,15 @@
 """Batched pairwise inference: the network on a list of image pairs (dust3r.inference semantics).
 
-Fixed-size batches (the last one padded), one jit compile per image shape and batch size,
-results gathered on the host. With several local devices the batch axis is sharded over a
-'data' mesh axis (params replicated). When every pair's reverse is also in the list (what
-``make_pairs(symmetrize=True)`` gives) the pairs are regrouped as [(i,j), (j,i), ...] and the
-symmetrized shortcut encodes each image of a batch once (half the encoder cost); results are
-returned in the caller's pair order either way.
+Fixed-size batches (the last one padded), one jit compile per image shape, batch size and
+true_shape combination, results gathered on the host. With several local devices the batch
+axis is sharded over a 'data' mesh axis (params replicated).
+
+Default (``encode_once=True``): the encoder runs once per distinct frame and the decoder + heads
+run per pair on gathered encoder tokens; in a video graph (each frame in many pairs) this
+removes most of the encoder work. ``encode_once=False`` is the per-pair joint forward: when every
+pair's reverse is also in the list (what ``make_pairs(symmetrize=True)`` gives) the pairs are
+regrouped as [(i,j), (j,i), ...] and the symmetrized shortcut encodes each image of a batch once
+(half the encoder cost). Results are returned in the caller's pair order either way.
 """
 
 from __future__ import annotations
@@ -21,22 +25,53 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 
-@functools.lru_cache(maxsize=32)
-def _compiled(model: Any, bs: int, h: int, w: int, symmetrized: bool, ndev: int):
-    # true_shape is a closure constant (all rows = the image shape): the model then knows the
-    # orientation on the host and runs each head once (no per-row select)
-    ts = np.tile(np.array([[h, w]], np.int32), (bs, 1))
+def _mesh_shardings(ndev: int):
+    mesh = Mesh(np.array(jax.local_devices()[:ndev]), ("data",))
+    return NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
 
-    def fwd(params, img1, img2):
-        pred1, pred2 = model.apply({"params": params}, img1, img2, ts, ts, symmetrized=symmetrized)
-        return pred1["pts3d"], pred1["conf"], pred2["pts3d_in_other_view"], pred2["conf"]
 
+def _jit(fwd, ndev: int, n_data: int):
     if ndev == 1:
         return jax.jit(fwd), None, None
-    mesh = Mesh(np.array(jax.local_devices()[:ndev]), ("data",))
-    data = NamedSharding(mesh, PartitionSpec("data"))
-    repl = NamedSharding(mesh, PartitionSpec())
-    return jax.jit(fwd, in_shardings=(repl, data, data), out_shardings=data), data, repl
+    data, repl = _mesh_shardings(ndev)
+    return jax.jit(fwd, in_shardings=(repl,) + (data,) * n_data, out_shardings=data), data, repl
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(model: Any, bs: int, h: int, w: int, symmetrized: bool, ndev: int,
+              ts1: tuple[int, int] | None = None, ts2: tuple[int, int] | None = None):
+    # true_shape is a closure constant (every row the same): the model then knows the
+    # orientation on the host and runs each head once (no per-row select)
+    s1 = np.tile(np.array([ts1 or (h, w)], np.int32), (bs, 1))
+    s2 = np.tile(np.array([ts2 or (h, w)], np.int32), (bs, 1))
+
+    def fwd(params, img1, img2):
+        pred1, pred2 = model.apply({"params": params}, img1, img2, s1, s2, symmetrized=symmetrized)
+        return pred1["pts3d"], pred1["conf"], pred2["pts3d_in_other_view"], pred2["conf"]
+
+    return _jit(fwd, ndev, 2)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_encode(model: Any, bs: int, h: int, w: int, ts: tuple[int, int], ndev: int):
+    s = np.tile(np.array([ts], np.int32), (bs, 1))
+
+    def enc(params, img):
+        return model.apply({"params": params}, img, s, method="encode")
+
+    return _jit(enc, ndev, 1)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_decode(model: Any, bs: int, h: int, w: int, ts1: tuple[int, int], ts2: tuple[int, int], ndev: int):
+    s1 = np.tile(np.array([ts1], np.int32), (bs, 1))
+    s2 = np.tile(np.array([ts2], np.int32), (bs, 1))
+
+    def dec(params, f1, q1, f2, q2):
+        pred1, pred2 = model.apply({"params": params}, f1, q1, f2, q2, s1, s2, (h, w), method="decode")
+        return pred1["pts3d"], pred1["conf"], pred2["pts3d_in_other_view"], pred2["conf"]
+
+    return _jit(dec, ndev, 4)
 
 
 def _symmetric_order(pairs: np.ndarray) -> np.ndarray | None:
@@ -56,13 +91,64 @@ def _symmetric_order(pairs: np.ndarray) -> np.ndarray | None:
     return np.asarray(order, np.int64)
 
 
+def _batch_size(batch_size: int, n: int, unit: int) -> int:
+    """Fixed batch: a multiple of `unit` (device count, x2 when symmetrized), at most what `n` rows need."""
+    return max(unit, math.ceil(min(batch_size, n) / unit) * unit)
+
+
+def _batches(seq: np.ndarray, bs: int):
+    """Fixed-size index batches of `seq`; the last padded by repeating its leading entries
+    (whole symmetric pairs when seq is in [(i,j), (j,i), ...] order and bs is even). Yields (idx, n_real)."""
+    for s in range(0, len(seq), bs):
+        idx = seq[s:s + bs]
+        n_real = len(idx)
+        if n_real < bs:
+            idx = np.concatenate([idx, np.resize(idx, bs - n_real)])
+        yield idx, n_real
+
+
+def _true_shapes(true_shape, n: int, h: int, w: int, model: Any) -> np.ndarray:
+    """(N, 2) int32 per-frame true shape; each row (H, W) or, for portraits stored transposed, (W, H)."""
+    if true_shape is None:
+        return np.tile(np.array([[h, w]], np.int32), (n, 1))
+    ts = np.asarray(true_shape)
+    if ts.shape != (n, 2) or not np.issubdtype(ts.dtype, np.integer):
+        raise ValueError(f"true_shape: expected an (N={n}, 2) int array, got shape {ts.shape} ({ts.dtype})")
+    ok = ((ts == (h, w)) | (ts == (w, h))).all(1)
+    if not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        raise ValueError(f"true_shape[{k}] = {ts[k].tolist()}: must be the image tensor's (H, W) = ({h}, {w}) "
+                         f"or its transpose ({w}, {h})")
+    cfg = getattr(model, "config", None)
+    if cfg is not None and not cfg.landscape_only and (ts != (h, w)).any():
+        # the heads would then return portrait-layout maps: not stackable with the landscape ones
+        raise ValueError(f"true_shape: portrait rows ({w}, {h}) need a landscape_only=True model "
+                         f"(this one has landscape_only=False)")
+    return ts.astype(np.int32)
+
+
 def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.ndarray, batch_size: int = 16,
-                       progress: bool = True, symmetrize: bool | None = None) -> dict[str, np.ndarray]:
+                       progress: bool = True, symmetrize: bool | None = None, encode_once: bool = True,
+                       true_shape: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Run `model` on every pair.
 
     images: (N, H, W, 3) float32 in [-1, 1]; pairs: (E, 2) int (view1 index, view2 index).
+    true_shape: optional (N, 2) int per-frame (height, width); default every frame (H, W). Rows
+    (W, H) mark portrait frames stored transposed (ManyAR models with landscape_only=True).
     Returns numpy {'pts1': (E, H, W, 3), 'conf1': (E, H, W), 'pts2': (E, H, W, 3), 'conf2': (E, H, W)};
-    pts2 is view2's points in view1's camera. `symmetrize=None` uses the shortcut when possible.
+    pts2 is view2's points in view1's camera.
+
+    encode_once=True (default): the encoder runs once per distinct frame (fixed-size batches of
+    `batch_size` frames per true_shape group), its tokens are kept on the device, and the
+    decoder + heads run over the pairs in fixed-size batches of gathered token rows, one compile
+    per (true_shape1, true_shape2) combination. Memory for the kept tokens: N x T x enc_dim x 4
+    bytes (T = (H/16)(W/16)); ViT-L at 512x288: 576 x 1024 x 4 = 2.4 MB per frame, 150 MB for
+    65 frames. In a swinstride-5 video graph a frame is in ~20 directed pairs, so the encoder
+    (most of the FLOPs) runs ~10x less often than on the symmetrized per-pair path.
+    encode_once=False: the per-pair joint forward; `symmetrize=None` then uses the symmetrized
+    shortcut (each image of a [(i,j), (j,i)] pair encoded once) when every pair's reverse is
+    present. Both paths give the same outputs up to float32 reassociation; `symmetrize=True`
+    raises on either path when a reverse is missing.
     """
     images = np.asarray(images, np.float32)
     pairs = np.asarray(pairs)
@@ -74,32 +160,81 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
         raise ValueError(f"pairs: indices must be integers in [0, {len(images)}), got range "
                          f"[{pairs.min()}, {pairs.max()}] ({pairs.dtype})")
     n, h, w, _ = images.shape
+    ts_all = _true_shapes(true_shape, n, h, w, model)
     ndev = jax.local_device_count()
     order = _symmetric_order(pairs) if symmetrize in (None, True) else None
     if symmetrize and order is None:
         raise ValueError("symmetrize=True needs every pair's reverse (j, i) in `pairs`")
-    sym = order is not None
-    unit = ndev * (2 if sym else 1)  # batch a multiple of the device count (and even when symmetrized)
-    bs = max(unit, math.ceil(min(batch_size, len(pairs)) / unit) * unit)
-    fn, data_sh, repl_sh = _compiled(model, bs, h, w, sym, ndev)
+    e_tot = len(pairs)
+    out = {"pts1": np.empty((e_tot, h, w, 3), np.float32), "conf1": np.empty((e_tot, h, w), np.float32),
+           "pts2": np.empty((e_tot, h, w, 3), np.float32), "conf2": np.empty((e_tot, h, w), np.float32)}
+    names = tuple(out)
+    # pairs grouped by (true_shape1, true_shape2): every batch then has concrete, uniform shapes
+    keys = [(tuple(ts_all[i]), tuple(ts_all[j])) for i, j in pairs]
+    groups: dict[tuple, list[int]] = {}
+    for e, k in enumerate(keys):
+        groups.setdefault(k, []).append(e)
+    repl_sh = _mesh_shardings(ndev)[1] if ndev > 1 else None
     if repl_sh is not None:
         params = jax.device_put(params, repl_sh)
-    seq = order if sym else np.arange(len(pairs))
-    e_tot = len(seq)
-    outs: list[list[np.ndarray]] = [[], [], [], []]
-    for s in tqdm(range(0, e_tot, bs), disable=not progress, desc="pairwise inference", unit="batch"):
-        idx = seq[s:s + bs]
-        pad = bs - len(idx)
-        if pad:  # repeat the batch's leading entries (whole symmetric pairs: pad is even then)
-            idx = np.concatenate([idx, np.resize(idx, pad)])
-        i1 = images[pairs[idx, 0]]
-        i2 = images[pairs[idx, 1]]
-        if data_sh is not None:
-            i1, i2 = jax.device_put(i1, data_sh), jax.device_put(i2, data_sh)
-        res = fn(params, jnp.asarray(i1), jnp.asarray(i2))
-        for k, r in enumerate(res):
-            outs[k].append(np.asarray(r)[: bs - pad])
-    cat = [np.concatenate(o)[:e_tot] for o in outs]
-    inv = np.empty(e_tot, np.int64)
-    inv[seq] = np.arange(e_tot)
-    return {k: c[inv] for k, c in zip(("pts1", "conf1", "pts2", "conf2"), cat, strict=True)}
+
+    def put(x, sh):
+        return jax.device_put(x, sh) if sh is not None else jnp.asarray(x)
+
+    def store(idx, n_real, res):
+        for name, r in zip(names, res, strict=True):
+            out[name][idx[:n_real]] = np.asarray(r)[:n_real]
+
+    if not encode_once:
+        jobs = []
+        for (k1, k2), es in groups.items():
+            es = np.asarray(es, np.int64)
+            sub = _symmetric_order(pairs[es]) if order is not None and k1 == k2 else None
+            sym = sub is not None
+            seq = es[sub] if sym else es
+            bs = _batch_size(batch_size, len(seq), ndev * (2 if sym else 1))
+            jobs += [(k1, k2, sym, bs, idx, m) for idx, m in _batches(seq, bs)]
+        for k1, k2, sym, bs, idx, m in tqdm(jobs, disable=not progress, desc="pairwise inference", unit="batch"):
+            fn, data_sh, _ = _compiled(model, bs, h, w, sym, ndev, k1, k2)
+            store(idx, m, fn(params, put(images[pairs[idx, 0]], data_sh), put(images[pairs[idx, 1]], data_sh)))
+        return out
+
+    # ---- encode once per frame ----
+    used = np.unique(pairs)
+    frame_groups: dict[tuple, list[int]] = {}
+    for f in used:
+        frame_groups.setdefault(tuple(ts_all[f]), []).append(int(f))
+    enc_jobs = []
+    for k, fr in frame_groups.items():
+        bs = _batch_size(batch_size, len(fr), ndev)
+        enc_jobs += [(k, bs, idx, m) for idx, m in _batches(np.asarray(fr, np.int64), bs)]
+    dec_jobs = []
+    for (k1, k2), es in groups.items():
+        bs = _batch_size(batch_size, len(es), ndev)
+        dec_jobs += [(k1, k2, bs, idx, m) for idx, m in _batches(np.asarray(es, np.int64), bs)]
+    bar = tqdm(total=len(enc_jobs) + len(dec_jobs), disable=not progress, desc="pairwise inference (encode once)",
+               unit="batch")
+    enc_parts, enc_rows = [], []
+    for k, bs, idx, m in enc_jobs:
+        fn, data_sh, _ = _compiled_encode(model, bs, h, w, k, ndev)
+        f, q = fn(params, put(images[idx], data_sh))
+        enc_parts.append((f[:m], q[:m]))
+        enc_rows.append(idx[:m])
+        bar.update()
+    # tokens of every used frame, (N_used, T, enc_dim) float32 + (N_used, T, 2) int32, kept on device
+    # (several devices: gathered onto the first, re-sharded per decoder batch)
+    dev0 = jax.local_devices()[0] if ndev > 1 else None
+    feats = jnp.concatenate([jax.device_put(f, dev0) for f, _ in enc_parts])
+    poss = jnp.concatenate([jax.device_put(q, dev0) for _, q in enc_parts])
+    row_of = np.full(n, -1, np.int64)
+    row_of[np.concatenate(enc_rows)] = np.arange(len(feats))
+    del enc_parts  # the per-batch slices: keep one copy of the tokens
+    for k1, k2, bs, idx, m in dec_jobs:
+        fn, data_sh, _ = _compiled_decode(model, bs, h, w, k1, k2, ndev)
+        r1, r2 = (jnp.asarray(row_of[pairs[idx, c]]) for c in (0, 1))
+        args = [put(jnp.take(a, r, axis=0), data_sh) for r in (r1,) for a in (feats, poss)]
+        args += [put(jnp.take(a, r, axis=0), data_sh) for r in (r2,) for a in (feats, poss)]
+        store(idx, m, fn(params, *args))
+        bar.update()
+    bar.close()
+    return out

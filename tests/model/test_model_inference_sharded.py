@@ -23,15 +23,17 @@ SCRIPT = textwrap.dedent("""
     imgs = io("tiny_dpt")["sym2/view1/img"][:3].transpose(0, 2, 3, 1)
     pairs = np.array([(0, 1), (2, 0), (1, 2)])
     # batch_size 3 -> rounded up to 4 (multiple of the device count), one padded entry
-    out = pairwise_inference(model, params("tiny_dpt"), imgs, pairs, batch_size=3, progress=False)
     ts = np.array([[64, 96]] * 3, np.int32)
     p1, p2 = jax.jit(lambda p, a, b: model.apply({{"params": p}}, a, b, ts, ts))(
         params("tiny_dpt"), imgs[pairs[:, 0]], imgs[pairs[:, 1]])
     ref = dict(pts1=p1["pts3d"], conf1=p1["conf"], pts2=p2["pts3d_in_other_view"], conf2=p2["conf"])
-    for k, r in ref.items():
-        r = np.asarray(r)
-        err = np.abs(out[k] - r).max() / np.abs(r).max()
-        assert err < 5e-6, (k, err)
+    for once in (True, False):  # encode once: 3 frames -> encoder batch 4 (padded), decoder batch 4
+        out = pairwise_inference(model, params("tiny_dpt"), imgs, pairs, batch_size=3, progress=False,
+                                 encode_once=once)
+        for k, r in ref.items():
+            r = np.asarray(r)
+            err = np.abs(out[k] - r).max() / np.abs(r).max()
+            assert err < 5e-6, (once, k, err)
     print("OK")
 """)
 
