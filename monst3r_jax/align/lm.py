@@ -43,7 +43,6 @@ Gradients w.r.t. the predictions (implicit adjoint through the optimum) are not 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import jax
@@ -57,6 +56,7 @@ from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams, cam_to_world, intrinsics
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.robust import masked_smooth_l1_parts
+from monst3r_jax.jit import tuned_jit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,9 +67,14 @@ class LMConfig:
     eps: float = 1e-6  # IRLS norm floor (scene units)
     with_flow: bool | None = None  # None: the flow term whenever the data/config have one
     fixed_frame: int | None = None  # gauge frame; None = smallest stored translation
-    rtol: float = 1e-6  # stop after an accepted step with relative decrease below this
+    # stop after an accepted step with relative decrease below this. 1e-3: on the bench scenes the poses and
+    # depths stop improving (ATE/AbsRel vs ground truth) well before the objective's last 0.1 % (BENCHMARKS.md)
+    rtol: float = 1e-3
     max_depth_step: float | None = 1.0  # per-pixel trust region on the log-depth step (lm_schur.lm_direction)
     max_rejects: int = 5  # stop after this many consecutive rejected steps (round-off floor reached)
+    # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries
+    # (~1.5 KB per band pixel and occurrence slot); the step does not depend on it (up to float summation order)
+    tile_pixels: int | None = 8192
 
 
 def _flow_stats(params: AlignParams, data: AlignData, cfg: AlignConfig):
@@ -92,7 +97,7 @@ def _flow_stats(params: AlignParams, data: AlignData, cfg: AlignConfig):
     return jnp.sum(jax.lax.map(chunk, xs), 0)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "with_flow"))
+@tuned_jit(static_argnames=("cfg", "with_flow"))
 def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     """(objective with the held gate, official objective, flow_i + flow_j)."""
     total, terms = objective(params, data, cfg, epoch=cfg.flow_start_iter if with_flow else 0)
@@ -104,9 +109,11 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     return held, total, flow
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "with_flow", "fixed_frame", "max_dl"))
-def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed_frame: int, eps, gated,
-          max_dl=None):
+@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"))
+def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated,
+          max_dl=None, tile=None):
+    """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays."""
+    pose_fixed, depth_fixed, focal_fixed = fixed
     st = decode(params, cfg.norm_pw_scale)
     fl = None
     if with_flow:
@@ -114,14 +121,20 @@ def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fix
         scale = data.area * cfg.flow_loss_weight / jnp.maximum(s[jnp.array([1, 3])], 1.0)
         fl = FlowLin(scale=jnp.where(gated, 0.0, scale).astype(params.log_depth.dtype), pxl_thre=cfg.pxl_thre)
     dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, cfg.temporal_smoothing_weight,
-                                       cfg.translation_weight, eps, fixed_frame, max_dl)
-    trial = retract(params, dc, dl, fixed_frame, cfg.norm_pw_scale)
+                                       cfg.translation_weight, eps, pose_fixed, max_dl, tile, depth_fixed,
+                                       focal_fixed)
+    trial = retract(params, dc, dl, pose_fixed, cfg.norm_pw_scale)
+    trial = trial._replace(focals=jnp.where(focal_fixed, params.focals, trial.focals))
     return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl))
 
 
 def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig = LMConfig(),
-             max_iters: int | None = None, verbose: bool = False):
+             max_iters: int | None = None, verbose: bool = False, frozen_frames=None, freeze_focal: bool = False):
     """Minimise the official objective from ``params`` with IRLS-LM. Returns ``(params, info)``.
+
+    ``frozen_frames``: frame indices (or an (N,) bool mask) whose pose AND depths are held at their values in
+    ``params`` (window-wise mode's overlap frames, preset frames); they also fix the rigid gauge, so no gauge
+    frame is held then. ``freeze_focal``: hold the (shared) focal (preset intrinsics).
 
     info: per iteration (numpy arrays) objective (held-gate value after the iteration), objective_official,
     damping (lam used), accepted, rho, step_cam (||dc||), step_depth (max |dl|), pred (model decrease),
@@ -139,11 +152,25 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     with_flow = flow_enabled(data, cfg) if lm.with_flow is None else bool(lm.with_flow)
     if with_flow and not flow_enabled(data, cfg):
         raise ValueError("solve_lm: with_flow=True but the data has no flows or flow_loss_weight is 0")
+    frozen = np.zeros(n, bool)
+    if frozen_frames is not None:
+        ff = np.asarray(frozen_frames)
+        if ff.dtype == bool:
+            if ff.shape != (n,):
+                raise ValueError(f"solve_lm: frozen_frames bool mask must be ({n},), got {ff.shape}")
+            frozen = ff.copy()
+        else:
+            ff = ff.astype(int).reshape(-1)
+            if ff.size and (ff.min() < 0 or ff.max() >= n):
+                raise ValueError(f"solve_lm: frozen_frames must be in 0..{n - 1}, got {ff.tolist()}")
+            frozen[ff] = True
     fixed = lm.fixed_frame
     if fixed is None:
         fixed = int(np.argmin(np.abs(np.asarray(params.poses[:, 4:7])).sum(-1)))
     if not 0 <= fixed < n:
         raise ValueError(f"solve_lm: fixed_frame must be in 0..{n - 1}, got {fixed}")
+    pose_fixed = frozen if frozen.any() else np.arange(n) == fixed
+    fixed_arrays = (jnp.asarray(pose_fixed), jnp.asarray(frozen), jnp.asarray(bool(freeze_focal)))
     tab = build_tables(data.ei, data.ej, data.valid)
     max_iters = lm.max_iters if max_iters is None else int(max_iters)
     dt = params.log_depth.dtype
@@ -164,8 +191,8 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
                             "step_depth", "pred", "time")}
     t0 = time.perf_counter()
     for it in range(max_iters):
-        trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed, eps,
-                                       jnp.asarray(gated), lm.max_depth_step)
+        trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed_arrays, eps,
+                                       jnp.asarray(gated), lm.max_depth_step, lm.tile_pixels)
         new, new_off, new_fv = evaluate(trial, gated)
         pred = float(pred)
         rho = (cur - new) / pred if pred > 0 else -1.0
@@ -193,5 +220,6 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
         if (ok and rel < lm.rtol) or lam > lm.lam_max or rejects >= lm.max_rejects:
             break
     info = {k: np.asarray(v) for k, v in hist.items()}
-    info.update(init_objective=init, fixed_frame=fixed, with_flow=with_flow, n_cams=6 * n + 1 + 7 * e)
+    info.update(init_objective=init, fixed_frame=fixed if not frozen.any() else None,
+                frozen_frames=np.flatnonzero(frozen), with_flow=with_flow, n_cams=6 * n + 1 + 7 * e)
     return params, info

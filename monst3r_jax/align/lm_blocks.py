@@ -110,15 +110,17 @@ def n_cams(n: int, e: int) -> int:
     return 6 * n + 1 + 7 * e
 
 
-def retract(params: AlignParams, dc, dl, fixed_frame: int, norm_pw_scale: bool = True) -> AlignParams:
-    """Apply a tangent step (dc: (K,) raw camera vector, dl: (N, H, W)) and re-encode."""
+def retract(params: AlignParams, dc, dl, pose_fixed, norm_pw_scale: bool = True) -> AlignParams:
+    """Apply a tangent step (dc: (K,) raw camera vector, dl: (N, H, W)) and re-encode; frames with
+    ``pose_fixed`` (N,) bool (or the single frame index) keep their exact pose parameters."""
     n, e = params.poses.shape[0], params.pw_poses.shape[0]
     st = decode(params, norm_pw_scale)
     dp = dc[: 6 * n].reshape(n, 6)
     R = rotvec_to_rotmat(dp[:, :3]) @ st.R
     t = st.t + dp[:, 3:]
     poses = jnp.concatenate([rotmat_to_quat_xyzw(R), signed_log1p(t)], -1)
-    keep = (jnp.arange(n) == fixed_frame)[:, None]
+    pf = jnp.asarray(pose_fixed)
+    keep = (pf if pf.ndim == 1 else jnp.arange(n) == pf)[:, None]
     poses = jnp.where(keep, params.poses, poses)  # the gauge frame keeps its exact parameters
     dq = dc[6 * n + 1:].reshape(e, 7)
     sig = params.pw_poses[:, 7] + dq[:, 6]
@@ -131,11 +133,45 @@ def retract(params: AlignParams, dc, dl, fixed_frame: int, norm_pw_scale: bool =
                        focals=params.focals + dc[6 * n])
 
 
-def rays(hw, f, dtype):
-    """(P, 3) K^-1 (u, v, 1) on the integer grid, pp (W/2, H/2)."""
+def rays(hw, f, dtype, rows=None):
+    """(P, 3) K^-1 (u, v, 1) on the integer grid, pp (W/2, H/2); ``rows`` = (r0, hr): only rows r0..r0+hr."""
     h, w = hw
-    v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
+    r0, hr = (0, h) if rows is None else rows
+    v, u = jnp.meshgrid(r0 + jnp.arange(hr, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
     return jnp.stack([(u - w / 2.0) / f, (v - h / 2.0) / f, jnp.ones_like(u)], -1).reshape(-1, 3)
+
+
+def pixel_coords(w, dtype, rows):
+    """(u, v) (P,) integer pixel coordinates of the row band ``rows`` = (r0, hr)."""
+    r0, hr = rows
+    q = jnp.arange(hr * w)
+    return (q % w).astype(dtype), (r0 + q // w).astype(dtype)
+
+
+def row_tile(h: int, w: int, target_pixels: int | None) -> int:
+    """Rows per pixel tile: the largest divisor of h whose band has at most ``target_pixels`` pixels (>= 1 row).
+    Every LM quantity is a sum over pixels or per pixel, so tiles only bound the live per-pixel temporaries."""
+    if not target_pixels or h * w <= target_pixels:
+        return h
+    best = 1
+    for d in range(1, h + 1):
+        if h % d == 0 and d * w <= target_pixels:
+            best = d
+    return best
+
+
+def take_rows(arr, e, axis: int, rows):
+    """arr[e] restricted to rows r0..r0+hr of its image axis ``axis`` (one gather, no full-frame copy)."""
+    r0, hr = rows
+
+    def one(ei):
+        start = [jnp.asarray(ei, jnp.int32)] + [jnp.int32(0)] * (arr.ndim - 1)
+        start[axis] = jnp.asarray(r0, jnp.int32)
+        size = [1] + list(arr.shape[1:])
+        size[axis] = hr
+        return jax.lax.dynamic_slice(arr, start, size)[0]
+
+    return jax.vmap(one)(e)
 
 
 def _skew(v):  # (..., 3) -> (..., 3, 3) with skew(v) x = v x x
@@ -192,21 +228,25 @@ class AlignLin(NamedTuple):
     b: jnp.ndarray  # (D, 3, P) s R_e x
 
 
-def align_lin(n, ld, st: LinState, data: AlignData, tab: Tables, eps) -> AlignLin:
-    """Alignment terms of frame n; Jacobian row block of a pixel J = [-[a]x, I, dphi, [b]x, -I, -b]
+def align_lin(n, ld, st: LinState, data: AlignData, tab: Tables, eps, rows=None) -> AlignLin:
+    """Alignment terms of frame n (pixels of the row band ``rows`` = (r0, hr), default all; ``ld`` is the
+    band's log-depth); Jacobian row block of a pixel J = [-[a]x, I, dphi, [b]x, -I, -b]
     over [dtheta_n, dt_n, dphi, domega_e, dtau_e, dsig'_e] (never materialised: see ``ALIGN_C``)."""
     h, w = data.pred_i.shape[1:3]
-    p = h * w
+    rows = (0, h) if rows is None else rows
+    p = rows[1] * w
     dt = ld.dtype
-    ray = rays((h, w), st.f, dt)
+    ray = rays((h, w), st.f, dt, rows)
     depth = jnp.exp(ld)  # (P,)
     a_cam = depth[:, None] * ray
     a = a_cam @ st.R[n].T  # (P, 3)
     dphi = -(a_cam * jnp.array([1.0, 1.0, 0.0], dt)) @ st.R[n].T / FOCAL_BREAK  # (P, 3)
     X = a + st.t[n]
     e, v, ok = tab.e[n], tab.v[n], tab.ok[n]
-    x = jnp.where((v == 0)[:, None, None], data.pred_i[e].reshape(-1, p, 3), data.pred_j[e].reshape(-1, p, 3))
-    c = jnp.where((v == 0)[:, None], data.w_i[e].reshape(-1, p), data.w_j[e].reshape(-1, p)) * ok[:, None]
+    x = jnp.where((v == 0)[:, None, None], take_rows(data.pred_i, e, 1, rows).reshape(-1, p, 3),
+                  take_rows(data.pred_j, e, 1, rows).reshape(-1, p, 3))
+    c = jnp.where((v == 0)[:, None], take_rows(data.w_i, e, 1, rows).reshape(-1, p),
+                  take_rows(data.w_j, e, 1, rows).reshape(-1, p)) * ok[:, None]
     # NB: a broadcast multiply-sum here gave different float32 steps on the fixture (kept as einsum)
     b = st.ps[e][:, None, None] * jnp.einsum("dij,dpj->dip", st.pR[e], x)  # (D, 3, P)
     r = X.T[None] - b - st.pu[e][:, :, None]
@@ -240,7 +280,7 @@ def flow_expansion(n, st: LinState, tab: Tables):
         jnp.concatenate([jnp.zeros((d_, 1, 6), dt), jnp.ones((d_, 1, 1), dt)], -1)], 1)
 
 
-def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, v7=None) -> FlowTerms:
+def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, v7=None, rows=None) -> FlowTerms:
     """Ego-flow residuals with source frame n (official ``warp_by_disp`` numerics, analytic derivatives).
 
     a = R_o^T (R_n ray + (t_n - t_o) disp), disp = 1/(D + 1e-6); flow = (f a_xy + c a_z)/(a_z + 1e-6) - p.
@@ -250,13 +290,15 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     instead holds the product J7 v7 (D, 2, P) (back-substitution: the rows are never formed).
     """
     h, w = data.pred_i.shape[1:3]
-    p = h * w
+    rows = (0, h) if rows is None else rows
+    p = rows[1] * w
     dt = ld.dtype
     e, v, o, ok = tab.e[n], tab.v[n], tab.o[n], tab.ok[n]
-    F = jnp.where((v == 0)[:, None, None], data.flow_ij[e].reshape(-1, 2, p), data.flow_ji[e].reshape(-1, 2, p))
-    m = data.static[n].reshape(1, p) & ok[:, None]  # (D, P)
+    F = jnp.where((v == 0)[:, None, None], take_rows(data.flow_ij, e, 2, rows).reshape(-1, 2, p),
+                  take_rows(data.flow_ji, e, 2, rows).reshape(-1, 2, p)).astype(dt)
+    m = take_rows(data.static, n[None], 1, rows).reshape(1, p) & ok[:, None]  # (D, P)
     mf = m[:, None].astype(dt)  # (D, 1, P)
-    ray = rays((h, w), st.f, dt)  # (P, 3)
+    ray = rays((h, w), st.f, dt, rows)  # (P, 3)
     depth = jnp.exp(ld)
     disp = 1.0 / (depth + 1e-6)
     ddisp = -depth * disp * disp  # d disp / d log-depth
@@ -269,8 +311,7 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     zt = ac[2] + 1e-6
     cx, cy = w / 2.0, h / 2.0
     f = st.f
-    u = (jnp.arange(p) % w).astype(dt)
-    vv = (jnp.arange(p) // w).astype(dt)
+    u, vv = pixel_coords(w, dt, rows)
     iz = 1.0 / zt
     qx = (f * ac[0] + cx * ac[2]) / zt
     qy = (f * ac[1] + cy * ac[2]) / zt

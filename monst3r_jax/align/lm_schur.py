@@ -36,12 +36,13 @@ from monst3r_jax.align.lm_blocks import (
     flow_blocks,
     flow_expansion,
     n_cams,
+    row_tile,
     temporal_blocks,
 )
 from monst3r_jax.align.objective import AlignData
 
 
-def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps):
+def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, rows=None):
     """Per-frame blocks: Hdd (P,), gd (P,), B^T (Kn, P), idxB (Kn,), camera blocks [(blocks, grads, idx)],
     model value (IRLS objective x A at the current iterate).
 
@@ -54,7 +55,7 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     dt = ld.dtype
     pose_n = 6 * n + jnp.arange(6)
     pair_idx = 6 * N + 1 + 7 * e[:, None] + jnp.arange(7)  # (D, 7)
-    al = align_lin(n, ld, st, data, tab, eps)
+    al = align_lin(n, ld, st, data, tab, eps, rows)
     d_, p_ = al.w.shape
     wsum = jnp.sum(al.w, 0)  # (P,)
     Hdd = wsum * jnp.sum(al.a * al.a, 0)
@@ -79,7 +80,7 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     idxB = [own_idx, pair_idx.reshape(-1)]
     value = jnp.sum(al.val)
     if fl is not None:
-        ft = flow_blocks(n, ld, st, data, tab, fl)
+        ft = flow_blocks(n, ld, st, data, tab, fl, rows=rows)
         Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
         gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
         Jw = ft.J7 * ft.w.reshape(d_, 1, -1)  # (D, 7, 2P)
@@ -102,14 +103,14 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     return Hdd, gd, Bt, jnp.concatenate(idxB), list(zip(Hc, gc, idx)), value
 
 
-def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, dc_eff):
+def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, dc_eff, rows=None):
     """Hdd (P,), gd (P,) and B_n dc (P,) computed matrix-free (J v in closed form), for the depth
     back-substitution."""
     N = st.R.shape[0]
     e, o = tab.e[n], tab.o[n]
     fi = 6 * N
     pose_n = 6 * n + jnp.arange(6)
-    al = align_lin(n, ld, st, data, tab, eps)
+    al = align_lin(n, ld, st, data, tab, eps, rows)
     Hdd = jnp.sum(al.w, 0) * jnp.sum(al.a * al.a, 0)
     gd = jnp.sum(al.w * jnp.sum(al.r * al.a[None], 1), 0)
     d_ = e.shape[0]
@@ -128,7 +129,7 @@ def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLi
         i_f = jnp.concatenate([jnp.broadcast_to(pose_n, (d_, 6)), 6 * o[:, None] + jnp.arange(6),
                                jnp.full((d_, 1), fi)], -1)
         v7 = jnp.einsum("dai,da->di", flow_expansion(n, st, tab), dc_eff[i_f])  # (D, 7)
-        ft = flow_blocks(n, ld, st, data, tab, fl, v7=v7)
+        ft = flow_blocks(n, ld, st, data, tab, fl, v7=v7, rows=rows)
         Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
         gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
         Jcv = ft.J7  # (D, 2, P) = J7 v7
@@ -152,33 +153,52 @@ def _inv_damped(Hdd, lam):
 
 
 def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, lam,
-                 w_t: float, tw: float, eps, fixed_frame: int, max_dl: float | None = None):
+                 w_t: float, tw: float, eps, pose_fixed, max_dl: float | None = None,
+                 tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None):
     """Solve the damped IRLS-GN system. Returns (dc_raw (K,), dl (N,H,W), pred (model decrease x A),
     value (IRLS model value x A at the current iterate)).
 
     ``max_dl``: optional per-pixel trust region on the back-substituted log-depth step (|dl| clipped).
     The GN model is linear in log-depth while the alignment residual is linear in depth, so pixels with a
     residual much larger than their depth (outliers) get steps of e^10 that no damping of the camera
-    system fixes; clipping them keeps the rest of the step acceptable (then ``pred`` is approximate)."""
+    system fixes; clipping them keeps the rest of the step acceptable (then ``pred`` is approximate).
+
+    ``pose_fixed`` (N,) bool: frames whose pose is held (the gauge frame, or frozen frames); ``depth_fixed``
+    (N,) bool: frames whose depths are held (their pixels are constants: not eliminated, dl = 0);
+    ``focal_fixed``: hold the focal.
+
+    ``tile_pixels``: both scans run over (frame, row band) with at most this many pixels per band (every
+    quantity is per pixel or a sum over pixels, so the result does not depend on it); it bounds the live
+    per-pixel temporaries, i.e. the solver's peak memory beyond the data. None = whole frames."""
     N, h, w = params.log_depth.shape
     E = params.pw_poses.shape[0]
     K = n_cams(N, E)
     dt = params.log_depth.dtype
-    ld = params.log_depth.reshape(N, -1)
+    hr = row_tile(h, w, tile_pixels)
+    nt = h // hr
+    ld = params.log_depth.reshape(N * nt, hr * w)  # row bands of each frame, frame-major
+    fr = jnp.repeat(jnp.arange(N), nt)
+    r0 = jnp.tile(jnp.arange(nt) * hr, N)
     A = data.area.astype(dt)
+    dfix = jnp.zeros(N, bool) if depth_fixed is None else jnp.asarray(depth_fixed, bool)
 
-    def body(carry, n):
+    def inv_hdd(Hdd, n):  # frozen depths: nothing to eliminate
+        return jnp.where(dfix[n], 0.0, _inv_damped(Hdd, lam))
+
+    def body(carry, x):
         Hcc, gc, Ss, rs, val = carry
-        Hdd, gd, Bt, idxB, blocks, v = _frame_system(n, ld[n], st, data, tab, fl, eps)
+        n, r, k = x
+        Hdd, gd, Bt, idxB, blocks, v = _frame_system(n, ld[k], st, data, tab, fl, eps, (r, hr))
         Hcc, gc = _scatter(Hcc, gc, blocks)
-        Bi = Bt * _inv_damped(Hdd, lam)[None]
+        Bi = Bt * inv_hdd(Hdd, n)[None]
         Ss = Ss.at[idxB[:, None], idxB[None, :]].add(Bi @ Bt.T)
         rs = rs.at[idxB].add(Bi @ gd)
         return (Hcc, gc, Ss, rs, val + v), None
 
     z = jnp.zeros((K, K), dt)
     zk = jnp.zeros((K,), dt)
-    (Hcc, gc, Ss, rs, value), _ = jax.lax.scan(body, (z, zk, z, zk, jnp.zeros((), dt)), jnp.arange(N))
+    xs = (fr, r0, jnp.arange(N * nt))
+    (Hcc, gc, Ss, rs, value), _ = jax.lax.scan(body, (z, zk, z, zk, jnp.zeros((), dt)), xs)
     Ht, gt, vt = temporal_blocks(st, A * w_t, tw, eps)
     tidx = jnp.concatenate([6 * jnp.arange(N - 1)[:, None] + jnp.arange(6),
                             6 * jnp.arange(1, N)[:, None] + jnp.arange(6)], -1)
@@ -200,7 +220,9 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     S = proj_mat(Hcc - Ss) + jnp.diag(lam * Dc)
     g_raw = proj_vec(gc)
     rhs = proj_vec(gc - rs)
-    fixed = jnp.zeros(K, bool).at[6 * fixed_frame + jnp.arange(6)].set(True).at[sidx[0]].set(True)
+    fixed = jnp.concatenate([jnp.repeat(jnp.asarray(pose_fixed, bool), 6),
+                             jnp.asarray(False if focal_fixed is None else focal_fixed, bool)[None],
+                             jnp.zeros(7 * E, bool)]).at[sidx[0]].set(True)
     S = jnp.where(fixed[:, None] | fixed[None, :], 0.0, S) + jnp.diag(fixed.astype(dt))
     rhs = jnp.where(fixed, 0.0, rhs)
     S = 0.5 * (S + S.T)
@@ -208,19 +230,20 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     dc = -jax.scipy.linalg.cho_solve((L, True), rhs)
     dc_eff = proj_vec(dc)
 
-    def back(carry, n):
+    def back(carry, x):
         gdl, ddl = carry
+        n, r, k = x
         if _BACKSUB_MATRIX_FREE:
-            Hdd, gd, bdc = _frame_backsub(n, ld[n], st, data, tab, fl, eps, dc_eff)
+            Hdd, gd, bdc = _frame_backsub(n, ld[k], st, data, tab, fl, eps, dc_eff, (r, hr))
         else:
-            Hdd, gd, Bt, idxB, _, _ = _frame_system(n, ld[n], st, data, tab, fl, eps)
+            Hdd, gd, Bt, idxB, _, _ = _frame_system(n, ld[k], st, data, tab, fl, eps, (r, hr))
             bdc = dc_eff[idxB] @ Bt
-        dl = -_inv_damped(Hdd, lam) * (gd + bdc)
+        dl = -inv_hdd(Hdd, n) * (gd + bdc)
         if max_dl is not None:
             dl = jnp.clip(dl, -max_dl, max_dl)
         return (gdl + jnp.sum(gd * dl), ddl + jnp.sum(Hdd * dl * dl)), dl
 
-    (gdl, ddl), dl = jax.lax.scan(back, (jnp.zeros((), dt), jnp.zeros((), dt)), jnp.arange(N))
+    (gdl, ddl), dl = jax.lax.scan(back, (jnp.zeros((), dt), jnp.zeros((), dt)), xs)
     gdelta = jnp.dot(g_raw, dc) + gdl
     pred = -0.5 * gdelta + 0.5 * lam * (jnp.sum(Dc * dc * dc) + ddl)
     return dc, dl.reshape(N, h, w), pred, value

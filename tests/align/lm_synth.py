@@ -66,4 +66,4 @@ def perturb(p, seed=1, rot_deg=2.0, trans=0.05, depth=0.05, focal=0.05, pair=0.0
     dc[6 * n + 1:] = dq.ravel()
     dl = rng.normal(0, depth, p.log_depth.shape)
     dt = p.log_depth.dtype
-    return retract(p, jnp.asarray(dc, dt), jnp.asarray(dl, dt), fixed_frame=-1)
+    return retract(p, jnp.asarray(dc, dt), jnp.asarray(dl, dt), -1)

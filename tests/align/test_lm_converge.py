@@ -33,7 +33,7 @@ def test_lm_converges_to_exact_solution_monotonically():
     data = make_align_data(pairs, CFG)
     p0 = perturb(exact, seed=1)
     start = float(objective(p0, data, CFG, epoch=CFG.flow_start_iter)[0])
-    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12))
+    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12, rtol=1e-9))
     assert info["with_flow"]
     obj = np.concatenate([[info["init_objective"]], info["objective"]])
     assert np.all(np.diff(obj) <= 0.0), obj  # accepted steps only lower the objective
@@ -55,6 +55,31 @@ def test_lm_converges_to_exact_solution_monotonically():
     rot_err = np.linalg.norm(rel[..., :3, :3] - rel_gt[..., :3, :3], axis=(-2, -1)) / np.sqrt(2)
     assert np.degrees(rot_err).max() < 0.01
     assert np.abs(rel[..., :3, 3] - rel_gt[..., :3, 3]).max() < 1e-4 * np.abs(gt["c2w"][:, :3, 3]).max() + 1e-5
+
+
+def test_lm_frozen_frames_stay_put_and_fix_the_gauge():
+    """Frames 0 and 1 frozen at the exact solution: they do not move (bit for bit), and because they fix the
+    world frame and scale, the other frames converge to the exact ABSOLUTE poses (no gauge alignment)."""
+    pairs, exact, gt = problem(frames=(0, 2, 4, 6), stride=12)
+    data = make_align_data(pairs, CFG)
+    p0 = perturb(exact, seed=4)
+    keep = np.arange(4) < 2
+    p0 = p0._replace(poses=jnp.where(keep[:, None], exact.poses, p0.poses),
+                     log_depth=jnp.where(keep[:, None, None], exact.log_depth, p0.log_depth))
+    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12, rtol=1e-9), frozen_frames=[0, 1])
+    assert info["fixed_frame"] is None and info["frozen_frames"].tolist() == [0, 1]
+    np.testing.assert_array_equal(np.asarray(p.poses[:2]), np.asarray(p0.poses[:2]))
+    np.testing.assert_array_equal(np.asarray(p.log_depth[:2]), np.asarray(p0.log_depth[:2]))
+    c2w = np.asarray(cam_to_world(p), np.float64)
+    assert np.abs(c2w[2:, :3, 3] - gt["c2w"][2:, :3, 3]).max() < 1e-4 * np.abs(gt["c2w"][:, :3, 3]).max() + 1e-5
+    rot_err = np.linalg.norm(c2w[2:, :3, :3] - gt["c2w"][2:, :3, :3], axis=(-2, -1)) / np.sqrt(2)
+    assert np.degrees(rot_err).max() < 0.01
+    assert np.max(np.abs(np.asarray(depths(p))[2:] / gt["depth"][2:] - 1)) < 1e-3
+    # a frozen focal stays put too
+    pf, _ = solve_lm(p0, data, CFG, LMConfig(max_iters=2), frozen_frames=[0, 1], freeze_focal=True)
+    np.testing.assert_array_equal(np.asarray(pf.focals), np.asarray(p0.focals))
+    with pytest.raises(ValueError, match="frozen_frames must be in 0..3"):
+        solve_lm(p0, data, CFG, frozen_frames=[7])
 
 
 @pytest.mark.xfail(strict=False, reason="lm_optx (stock optimistix LM on sqrt residuals) does not yet report "

@@ -11,6 +11,8 @@ equals A x the objective.
 
 from __future__ import annotations
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,16 +105,25 @@ def test_schur_step_equals_dense_gauss_newton():
                                                     CFG, epoch=CFG.flow_start_iter)[0]))(z0)
         np.testing.assert_allclose(g, A * np.asarray(gobj), rtol=1e-7, atol=1e-9 * np.abs(g).max())
 
-        step = jax.jit(lm_direction, static_argnums=(6, 7, 9))
+        step = jax.jit(lm_direction, static_argnums=(6, 7, 10, 11))
         diag = np.diag(H).copy()
         diag[npix:] += 1e-6 * np.mean(np.abs(diag[npix:]))
-        free = np.ones(npix + K, bool)
-        free[npix + 6 * fixed: npix + 6 * fixed + 6] = False
-        free[npix + 6 * n + 1 + 6] = False  # sigma_0
-        free[:npix] &= np.diag(H)[:npix] > 0
-        for lam in (1e-3, 1.0):
+        p_frame = npix // n
+        # (gauge frame only, whole frames) and (frozen frame: pose + depths held, focal held, row tiles)
+        cases = [(np.arange(n) == fixed, np.zeros(n, bool), False, None),
+                 (np.arange(n) == 1, np.arange(n) == 1, True, 2 * w)]
+        for (pose_fixed, depth_fixed, focal_fixed, tile), lam in itertools.product(cases, (1e-3, 1.0)):
+            free = np.ones(npix + K, bool)
+            for k in np.flatnonzero(pose_fixed):
+                free[npix + 6 * k: npix + 6 * k + 6] = False
+            for k in np.flatnonzero(depth_fixed):
+                free[k * p_frame:(k + 1) * p_frame] = False
+            free[npix + 6 * n] &= not focal_fixed
+            free[npix + 6 * n + 1 + 6] = False  # sigma_0
+            free[:npix] &= np.diag(H)[:npix] > 0
             dc, dl, pred, value = step(params, decode(params), data, tab, fl, lam, CFG.temporal_smoothing_weight,
-                                       CFG.translation_weight, EPS, fixed)
+                                       CFG.translation_weight, EPS, jnp.asarray(pose_fixed), None, tile,
+                                       jnp.asarray(depth_fixed), jnp.asarray(focal_fixed))
             # same objective: the IRLS model value at the iterate is A x H5's objective
             np.testing.assert_allclose(float(value), A * float(tot), rtol=1e-9)
             Hf = H[np.ix_(free, free)] + lam * np.diag(diag[free])
