@@ -10,6 +10,7 @@ report.html, and ATE / AbsRel against the ground truth.
 
 from __future__ import annotations
 
+import json
 import pathlib
 import time
 
@@ -53,17 +54,30 @@ def run(args) -> int:
     use_model = BUNDLED.exists() and not args.simulate
     t = time.perf_counter()
     if use_model:
+        import jax
+        import numpy as np
+
         from monst3r_jax.io.checkpoint import load_model
 
         model, params = load_model(BUNDLED)
         frames = Frames(images=scene.rgb, names=[f"frame_{i}" for i in range(args.frames)],
                         original_sizes=[(args.width, args.height)] * args.frames)
         pairs = predict_pairs(frames, model, params, edges)
-        source = f"bundled small model ({BUNDLED.name})"
+        n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+        info_file = BUNDLED / "training.json"  # written next to the weights when the model was bundled
+        info = json.loads(info_file.read_text()) if info_file.is_file() else {}
+        trained_on = info.get("trained_on", "synthetic clips")
+        source = (f"REAL network predictions from the bundled small model ({n_params / 1e6:.2f}M params, "
+                  f"trained on {trained_on} only)")
+        hw = info.get("resolution_hw")
+        if hw and tuple(hw) != (args.height, args.width):
+            print(f"warning: the bundled model was trained at {hw[0]}x{hw[1]}, this clip is "
+                  f"{args.height}x{args.width}; expect lower accuracy")
     else:
         sim = simulate_pair_predictions(scene.depth, scene.c2w, scene.K, edges, scene.dynamic_mask, seed=args.seed)
         pairs = PairsData(edges=edges, images=scene.rgb, **sim)
-        source = "SIMULATED predictions (ground truth + bench error model; no trained model is bundled yet)"
+        why = "--simulate given" if BUNDLED.exists() else "no trained model is bundled in this install"
+        source = f"SIMULATED predictions (ground truth + bench error model; {why})"
     print(f"network stage: {source}, {len(edges)} pairs, {time.perf_counter() - t:.1f}s")
     rec = reconstruct_from_pairs(pairs, cfg)
     pm = pose_metrics(rec.c2w, scene.c2w)

@@ -4,15 +4,17 @@ import numpy as np
 import pytest
 
 from monst3r_jax.cli import main
+from monst3r_jax.commands.demo import BUNDLED
 
 pytestmark = pytest.mark.slow
 
 
 def test_demo_runs_and_is_accurate(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--output", str(out)]) == 0
+    # --simulate: the thresholds below are for simulated predictions, not for the bundled small model
+    assert main(["demo", "--output", str(out), "--simulate"]) == 0
     text = capsys.readouterr().out
-    assert "accuracy vs ground truth" in text
+    assert "accuracy vs ground truth" in text and "SIMULATED predictions" in text
     meta = dict(line.split(": ", 1) for line in (out / "demo.txt").read_text().splitlines())
     # simulated predictions carry ~1% depth noise and a few percent distortion. Measured on this default
     # configuration (room_handheld, 10 frames, 64x96): ATE 0.042 after the MST init -> 0.015 after alignment
@@ -23,6 +25,8 @@ def test_demo_runs_and_is_accurate(tmp_path, capsys):
     assert (out / "report.html").exists() and np.loadtxt(out / "pred_traj.txt").shape == (10, 8)
     # a second run may replace its own previous output, but never a foreign folder
     assert main(["demo", "--output", str(out), "--frames", "4", "--solver", "adam"]) == 0
+    if BUNDLED.exists():  # without --simulate the bundled network runs, and the demo says so
+        assert "REAL network predictions from the bundled small model" in capsys.readouterr().out
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "x.txt").write_text("keep me")
