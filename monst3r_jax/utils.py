@@ -10,3 +10,37 @@ def peak_rss_mb() -> float:
     """Peak resident set size of this process in MB (ru_maxrss is KiB on Linux, bytes on macOS)."""
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r / (1024 * 1024) if sys.platform == "darwin" else r / 1024
+
+
+def aligned_empty(shape, dtype, align: int = 64):
+    """Uninitialised C-contiguous array whose data pointer is ``align``-byte aligned.
+
+    Why: XLA:CPU takes such a buffer without copying (``jax.device_put(a, may_alias=True)``), so the large
+    pairwise arrays of the alignment live once in memory instead of twice (numpy + device copy)."""
+    import numpy as np
+
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    buf = np.empty(n + align, np.uint8)
+    off = (-buf.ctypes.data) % align
+    return buf[off:off + n].view(dtype).reshape(shape)
+
+
+def aligned(a, align: int = 64):
+    """``a`` itself if it is C-contiguous and aligned, else an aligned copy."""
+    import numpy as np
+
+    a = np.asarray(a)
+    if a.flags.c_contiguous and a.ctypes.data % align == 0:
+        return a
+    out = aligned_empty(a.shape, a.dtype, align)
+    out[...] = a
+    return out
+
+
+def to_device_shared(a):
+    """Host array -> jax array sharing its memory where the backend allows it (CPU, aligned, contiguous).
+    The caller must not modify ``a`` afterwards (jax arrays are immutable)."""
+    import jax
+
+    return jax.device_put(aligned(a), may_alias=True)

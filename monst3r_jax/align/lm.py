@@ -83,11 +83,13 @@ def _flow_stats(params: AlignParams, data: AlignData, cfg: AlignConfig):
     ep = data.ei.shape[0]
     c2w, K = cam_to_world(params), intrinsics(params)
     depth = jnp.exp(params.log_depth)
-    xs = dict(ei=data.ei, ej=data.ej, valid=data.valid, fij=data.flow_ij, fji=data.flow_ji)
+    rows = jnp.minimum(jnp.arange(ep), data.flow_ij.shape[0] - 1)  # padding re-reads the last edge (masked)
+    xs = dict(ei=data.ei, ej=data.ej, valid=data.valid, rows=rows)
     xs = jax.tree.map(lambda a: a.reshape((ep // c, c) + a.shape[1:]), xs)
 
     def chunk(x):
         i, j = x["ei"], x["ej"]
+        x = dict(x, fij=data.flow_ij[x["rows"]], fji=data.flow_ji[x["rows"]])
         mi = (data.static[i] & x["valid"][:, None, None])[:, None]
         mj = (data.static[j] & x["valid"][:, None, None])[:, None]
         a = masked_smooth_l1_parts(ego_flow(depth[i], K[i], K[j], c2w[i], c2w[j]), x["fij"], mi, 1.0, cfg.pxl_thre)

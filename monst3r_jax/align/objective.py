@@ -38,36 +38,44 @@ from monst3r_jax.geometry.camera import depth_to_points, transform_points
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.robust import masked_smooth_l1_parts
 from monst3r_jax.geometry.rotation import safe_norm
+from monst3r_jax.utils import aligned_empty, to_device_shared
 
 
 class AlignData(NamedTuple):
-    """Fixed observations, edges padded to a multiple of the chunk size (padding has weight 0)."""
+    """Fixed observations. The per-edge index arrays are padded to a multiple of the chunk size (padding:
+    valid False, weight 0); the large per-pixel arrays are NOT padded (E rows: chunks gather their rows, the
+    padding rows re-read the last edge and are masked), so they can share memory with the host arrays."""
 
     ei: jnp.ndarray  # (Ep,) int32 first frame of each edge
     ej: jnp.ndarray  # (Ep,) int32 second frame
-    pred_i: jnp.ndarray  # (Ep, H, W, 3) frame i in the pair frame
-    pred_j: jnp.ndarray  # (Ep, H, W, 3) frame j in the pair frame
-    w_i: jnp.ndarray  # (Ep, H, W) ln conf1 (0 on padding)
-    w_j: jnp.ndarray  # (Ep, H, W) ln conf2
+    pred_i: jnp.ndarray  # (E, H, W, 3) frame i in the pair frame
+    pred_j: jnp.ndarray  # (E, H, W, 3) frame j in the pair frame
+    w_i: jnp.ndarray  # (E, H, W) ln conf1
+    w_j: jnp.ndarray  # (E, H, W) ln conf2
     valid: jnp.ndarray  # (Ep,) bool, False on padding
     area: jnp.ndarray  # () float32, E * H * W of the real edges
     static: jnp.ndarray  # (N, H, W) bool, True = static pixel (flow term uses it)
-    flow_ij: jnp.ndarray | None = None  # (Ep, 2, H, W)
-    flow_ji: jnp.ndarray | None = None  # (Ep, 2, H, W)
+    flow_ij: jnp.ndarray | None = None  # (E, 2, H, W)
+    flow_ji: jnp.ndarray | None = None  # (E, 2, H, W)
 
 
 def make_align_data(pairs: PairsData, cfg: AlignConfig, dynamic_masks=None) -> AlignData:
-    """Device arrays for the objective; ``dynamic_masks`` (N, H, W) overrides ``pairs.dynamic_masks``."""
+    """Device arrays for the objective; ``dynamic_masks`` (N, H, W) overrides ``pairs.dynamic_masks``.
+
+    On the CPU the point maps and flows share memory with ``pairs``' arrays (no copy when they are
+    64-byte aligned, as `load_pairs` returns them): do not modify those arrays while ``AlignData`` lives."""
     e, c = pairs.n_edges, cfg.chunk_size
     ep = -(-e // c) * c
     pad = ep - e
     n, (h, w) = pairs.n_frames, pairs.hw
 
-    def padded(a, fill=0.0):
+    def padded(a, fill=0):
         a = np.asarray(a)
-        if pad == 0:
-            return jnp.asarray(a)
         return jnp.asarray(np.concatenate([a, np.full((pad,) + a.shape[1:], fill, a.dtype)]))
+
+    def log_conf(conf):
+        conf = np.asarray(conf)
+        return to_device_shared(np.log(conf, out=aligned_empty(conf.shape, conf.dtype)))
 
     dyn = pairs.dynamic_masks if dynamic_masks is None else np.asarray(dynamic_masks, bool)
     if dyn is None:
@@ -76,11 +84,11 @@ def make_align_data(pairs: PairsData, cfg: AlignConfig, dynamic_masks=None) -> A
         raise ValueError(f"make_align_data: dynamic_masks must be ({n}, {h}, {w}), got {dyn.shape}")
     flows = {}
     if pairs.flow_ij is not None:
-        flows = dict(flow_ij=padded(pairs.flow_ij), flow_ji=padded(pairs.flow_ji))
+        flows = dict(flow_ij=to_device_shared(pairs.flow_ij), flow_ji=to_device_shared(pairs.flow_ji))
     return AlignData(
         ei=padded(pairs.edges[:, 0]), ej=padded(pairs.edges[:, 1]),
-        pred_i=padded(pairs.pts1), pred_j=padded(pairs.pts2),
-        w_i=padded(np.log(pairs.conf1)), w_j=padded(np.log(pairs.conf2)),
+        pred_i=to_device_shared(pairs.pts1), pred_j=to_device_shared(pairs.pts2),
+        w_i=log_conf(pairs.conf1), w_j=log_conf(pairs.conf2),
         valid=padded(np.ones(e, bool), False), area=jnp.float32(e * h * w),
         static=jnp.asarray(~dyn), **flows)
 
@@ -111,10 +119,8 @@ def _terms(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bo
     P = pair_transforms(params, cfg.norm_pw_scale)  # (E_real, 4, 4)
     P = jnp.concatenate([P, jnp.tile(jnp.eye(4, dtype=P.dtype), (e_pad - P.shape[0], 1, 1))])
 
-    xs = dict(ei=data.ei, ej=data.ej, pi=data.pred_i, pj=data.pred_j, wi=data.w_i, wj=data.w_j,
-              valid=data.valid, P=P)
-    if with_flow:
-        xs.update(fij=data.flow_ij, fji=data.flow_ji)
+    rows = jnp.minimum(jnp.arange(e_pad), data.pred_i.shape[0] - 1)  # padding re-reads the last edge (masked)
+    xs = dict(ei=data.ei, ej=data.ej, valid=data.valid, P=P, rows=rows)
     xs = jax.tree.map(lambda a: a.reshape((e_pad // c, c) + a.shape[1:]), xs)
 
     def flow_sums(src, dst, flow, valid):
@@ -124,12 +130,14 @@ def _terms(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bo
 
     @jax.checkpoint
     def chunk(x):
-        ai = jnp.sum(x["wi"] * safe_norm(world[x["ei"]] - transform_points(x["P"], x["pi"])))
-        aj = jnp.sum(x["wj"] * safe_norm(world[x["ej"]] - transform_points(x["P"], x["pj"])))
+        r, v = x["rows"], x["valid"][:, None, None]
+        wi, wj = jnp.where(v, data.w_i[r], 0.0), jnp.where(v, data.w_j[r], 0.0)
+        ai = jnp.sum(wi * safe_norm(world[x["ei"]] - transform_points(x["P"], data.pred_i[r])))
+        aj = jnp.sum(wj * safe_norm(world[x["ej"]] - transform_points(x["P"], data.pred_j[r])))
         out = [ai, aj]
         if with_flow:
-            out += flow_sums(x["ei"], x["ej"], x["fij"], x["valid"])
-            out += flow_sums(x["ej"], x["ei"], x["fji"], x["valid"])
+            out += flow_sums(x["ei"], x["ej"], data.flow_ij[r], x["valid"])
+            out += flow_sums(x["ej"], x["ei"], data.flow_ji[r], x["valid"])
         return jnp.stack(out)
 
     sums = jnp.sum(jax.lax.map(chunk, xs), axis=0)

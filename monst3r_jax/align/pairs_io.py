@@ -28,8 +28,11 @@ import dataclasses
 import os
 import tempfile
 import zipfile
+import zlib
 
 import numpy as np
+
+from monst3r_jax.utils import aligned_empty
 
 _REQUIRED = ("edges", "pts1", "conf1", "pts2", "conf2", "images")
 _OPTIONAL = ("flow_ij", "flow_ji", "dynamic_masks", "meta")
@@ -115,6 +118,28 @@ class PairsData:
         return self
 
 
+def _read_aligned(z, key: str) -> np.ndarray:
+    """One npz member read straight into a 64-byte aligned buffer (see utils.aligned_empty: the alignment
+    then shares it with XLA:CPU instead of copying); falls back to numpy's reader for unusual members."""
+    try:
+        with z.zip.open(key + ".npy") as f:
+            version = np.lib.format.read_magic(f)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read(f)
+            if fortran or dtype.hasobject:
+                return z[key]
+            out = aligned_empty(shape, dtype)
+            view, got = memoryview(out.reshape(-1).view(np.uint8)), 0
+            while got < view.nbytes:
+                k = f.readinto(view[got:])
+                if not k:
+                    raise ValueError(f"member {key!r} is truncated ({got} of {view.nbytes} bytes)")
+                got += k
+            return out
+    except (KeyError, AttributeError):
+        return z[key]
+
+
 def load_pairs(path) -> PairsData:
     """Read and validate a saved-pairs file (module docstring)."""
     path = os.fspath(path)
@@ -131,10 +156,13 @@ def load_pairs(path) -> PairsData:
         missing = [k for k in _REQUIRED if k not in keys]
         if missing:
             raise ValueError(f"{path}: missing key(s) {missing} (has {sorted(keys)})")
-        kw = {k: z[k] for k in _REQUIRED}
-        for k in _OPTIONAL:
-            if k in keys:
-                kw[k] = z[k].item() if k == "meta" else z[k]
+        try:
+            kw = {k: _read_aligned(z, k) for k in _REQUIRED}
+            for k in _OPTIONAL:
+                if k in keys:
+                    kw[k] = z[k].item() if k == "meta" else _read_aligned(z, k)
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as ex:
+            raise ValueError(f"{path}: cannot read the saved pairs ({ex})") from None
     return PairsData(**kw).validate(where=path)
 
 
