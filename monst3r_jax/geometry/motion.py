@@ -15,6 +15,10 @@ Normalisations (``normalise=``):
 * ``'conf'`` (robust, confidence-aware, not official): like 'percentile' but the quantile is taken only
   over pixels whose source-image confidence exceeds ``conf_thr`` (outliers mostly have low confidence).
 A constant map (max = min) normalises to 0 instead of the official NaN.
+
+The default (non-parity) alignment uses neither normalisation: percentile maps flag ~75 % static pixels on the
+bench (precision 0.11-0.25). It uses ``align.masks.robust_self_masks`` (FB-checked, per-map-median thresholds,
+vote) on the same PairViewer geometry, then ``align.masks.update_masks_global`` after the solve.
 """
 
 from __future__ import annotations

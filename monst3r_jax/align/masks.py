@@ -1,0 +1,306 @@
+"""Dynamic masks after the global solution (default mode; MonST3R appendix: S_global = S_t ∨ [α > ‖F_cam − F_est‖]).
+
+The self masks S_t (PIPELINE §5.6) come from per-pair PairViewer poses and depths, before any global
+optimisation. Once the global poses, intrinsics and depths are known, :func:`update_masks_global` redoes the
+ego-motion test with them and ORs the result into S_t.
+
+Per directed map (source frame n, target frame m, optical flow F_est = flow n->m, (H, W) per pixel p):
+
+* **flow cue** (the paper's): ``e_flow = ‖F_cam(p) − F_est(p)‖`` with F_cam the ego flow from the global D_n, K, c2w.
+* **depth cue** (ours): the flow is blind to motion along the viewing ray (a car driving towards the camera
+  expands almost like the static scene), so the point X_n(p) is also moved into camera m and its depth is
+  compared with the global depth of m at the matched pixel p + F_est(p): ``e_depth = |log(z_{n->m}(p) / D_m(p'))|``.
+* **validity**: a pixel votes only where the optical flow is forward-backward consistent
+  (``‖F_nm(p) + F_mn(p + F_nm(p))‖ < fb_thr``) and lands inside image m. DIS fails on textureless walls and on
+  long baselines; without this test those failures dominate every threshold (bench: the 75th percentile of
+  e_flow on static pixels is 14 px on room_orbit over all pairs, 1.4 px on FB-consistent pixels at offset 1).
+* **per-map scale**: the thresholds are relative to the map's median over its valid pixels (most pixels are
+  static, so the median measures the static residual of that pair): α_eff = α · max(median e_flow, 0.5 px),
+  β_eff = β · max(median e_depth, 0.005). Fixed pixel thresholds cannot serve both a 1-frame and a 5-frame pair.
+* **vote**: map k says "dynamic" at p if e_flow > α_eff or e_depth > β_eff. Frame n's score is the fraction of its
+  valid maps that vote dynamic, box-filtered over ``smooth`` x ``smooth`` pixels (a majority filter: removes
+  isolated speckles and fills pin-holes); dynamic where > ``vote``.
+* **unmeasured pixels**: where no map of frame n is FB-consistent, its in-image maps vote without the FB test.
+* **clean-up**: a 3x3 opening applied ``open_iters`` = 2 times removes structures up to 4 px wide, mostly the
+  lines along depth discontinuities where DIS smooths the flow across the occlusion boundary (bench, official
+  state: +0.01 to +0.03 IoU on every scene).
+* **edges used**: maps whose frame offset |m − n| ≤ max_offset (default 5; DIS on our bench is unreliable beyond),
+  or, for a frame that has no such map (e.g. oneref graphs), its maps with the smallest offset.
+
+Defaults (α = 4, β = 4, max_offset 5, vote 0.5, smooth 5, open_iters 2, fb_thr 1 px) were chosen on the three
+24-frame bench scenes with the official final state (so those IoUs are in-sample); see BENCHMARKS.md
+"Dynamic masks (IoU vs ground truth)".
+
+Memory: every (·, H, W) intermediate is per chunk of ``chunk`` edges; the accumulators are (N, H, W).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.ndimage import map_coordinates
+
+from monst3r_jax.geometry.egoflow import HIGHEST, ego_flow
+from monst3r_jax.geometry.motion import flow_error_map
+
+__all__ = ["SELF_MASK_CONFIG", "GlobalMaskConfig", "GlobalMasks", "update_masks_global", "robust_self_masks",
+           "mask_iou", "directed_maps"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GlobalMaskConfig:
+    alpha: float = 4.0  # flow threshold, in units of the map's median flow residual
+    beta: float = 4.0  # depth threshold, in units of the map's median |log depth ratio|; 0 disables the depth cue
+    min_flow_scale: float = 0.5  # px: floor of the flow scale (a perfect pair must not flag sub-pixel noise)
+    min_depth_scale: float = 0.005  # floor of the depth scale (relative)
+    fb_thr: float = 1.0  # px: forward-backward consistency threshold of the optical flow
+    min_valid: int = 100  # maps with fewer valid pixels do not vote
+    max_offset: int = 5  # largest |j - i| used (per frame at least its nearest maps)
+    vote: float = 0.5  # score threshold
+    smooth: int = 5  # box filter size of the score (odd; 1 = none)
+    open_iters: int = 2  # 3x3 binary opening of the thresholded global mask, this many erosions then dilations
+    chunk: int = 8  # edges per jitted chunk
+
+    def __post_init__(self):
+        if self.smooth < 1 or self.smooth % 2 == 0:
+            raise ValueError(f"GlobalMaskConfig.smooth must be an odd positive integer, got {self.smooth}")
+        if self.open_iters < 0:
+            raise ValueError(f"GlobalMaskConfig.open_iters must be >= 0, got {self.open_iters}")
+        if self.chunk < 1 or self.alpha <= 0 or self.beta < 0 or not 0 <= self.vote < 1:
+            raise ValueError(f"GlobalMaskConfig: need chunk >= 1, alpha > 0, beta >= 0, 0 <= vote < 1; got {self}")
+
+
+# the initial (pairwise) masks use the same test; PairViewer geometry is noisier, and these defaults keep them
+# precise (they are OR-ed into the updated masks), see BENCHMARKS.md
+SELF_MASK_CONFIG = GlobalMaskConfig()
+
+
+class GlobalMasks(NamedTuple):
+    masks: np.ndarray  # (N, H, W) bool: init ∨ global (the updated masks)
+    global_masks: np.ndarray  # (N, H, W) bool: the global test alone
+    score: np.ndarray  # (N, H, W) float32 smoothed vote fraction
+    n_valid: np.ndarray  # (N, H, W) float32 number of valid maps per pixel
+
+
+def mask_iou(pred, gt) -> float:
+    """IoU of two boolean arrays of the same shape (1.0 when both are empty)."""
+    pred, gt = np.asarray(pred, bool), np.asarray(gt, bool)
+    if pred.shape != gt.shape:
+        raise ValueError(f"mask_iou: shapes differ, {pred.shape} vs {gt.shape}")
+    union = np.logical_or(pred, gt).sum()
+    return float(np.logical_and(pred, gt).sum() / union) if union else 1.0
+
+
+def directed_maps(edges, n_frames: int, max_offset: int):
+    """Which edges / directions vote.
+
+    Returns (use_edges (P,) int indices into edges, use_i (P,) bool, use_j (P,) bool): direction i uses
+    flow_ij[e] with source i_e, direction j uses flow_ji[e] with source j_e. With the symmetrised make_pairs
+    layout (edge e + E/2 = reverse of e) only the first half is used, the second half being the same maps.
+    """
+    edges = np.asarray(edges)
+    if edges.ndim != 2 or edges.shape[1] != 2 or len(edges) == 0:
+        raise ValueError(f"update_masks_global: edges must be (E, 2) with E > 0, got {edges.shape}")
+    if edges.min() < 0 or edges.max() >= n_frames:
+        raise ValueError(f"update_masks_global: edge indices must be in [0, {n_frames}), "
+                         f"got {edges.min()}..{edges.max()}")
+    E = len(edges)
+    half = E // 2
+    sym = E % 2 == 0 and np.array_equal(edges[half:], edges[:half, ::-1])
+    idx = np.arange(half if sym else E)
+    ed = edges[idx]
+    off = np.abs(ed[:, 1] - ed[:, 0])
+    # nearest offset available to each source frame, so that no frame is left without maps
+    near = np.full(n_frames, np.iinfo(np.int64).max)
+    np.minimum.at(near, ed[:, 0], off)
+    np.minimum.at(near, ed[:, 1], off)
+    lim = np.maximum(near, max_offset)
+    return idx, off <= lim[ed[:, 0]], off <= lim[ed[:, 1]]
+
+
+def _sample(img, x, y):
+    """Bilinear sample of img (H, W) at float coords (H, W), edge-clamped."""
+    return map_coordinates(img, [y, x], order=1, mode="nearest")
+
+
+def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConfig):
+    """One directed map (source n, target m); all (H, W) / (3, 3) / (4, 4) / (2, H, W).
+
+    Returns (vote, valid, vote_any, inside) (H, W) bool: the FB-checked vote and validity, and the same
+    without the FB check (for pixels no map measures reliably).
+    """
+    H, W = D_n.shape
+    ys, xs = jnp.meshgrid(jnp.arange(H, dtype=D_n.dtype), jnp.arange(W, dtype=D_n.dtype), indexing="ij")
+    x2, y2 = xs + f_nm[0], ys + f_nm[1]
+    back = jnp.stack([_sample(f_mn[c], x2, y2) for c in range(2)])
+    fb = jnp.sqrt(jnp.sum((f_nm + back) ** 2, axis=0))
+    inside = (x2 >= 0) & (x2 <= W - 1) & (y2 >= 0) & (y2 <= H - 1)
+    inside = inside & (D_n > 0)
+    valid = (fb < cfg.fb_thr) & inside
+
+    e_flow = flow_error_map(ego_flow(D_n, K_n, K_m, T_n, T_m), f_nm)
+    # X_n(p) in camera m: z-depth of the rigidly moved point
+    rays = jnp.einsum("ij,hwj->hwi", jnp.linalg.inv(K_n), jnp.stack([xs, ys, jnp.ones_like(xs)], -1), precision=HIGHEST)
+    rel = jnp.linalg.solve(T_m, T_n)  # camera n -> camera m
+    z_nm = jnp.einsum("j,hwj->hw", rel[2, :3], rays * D_n[..., None], precision=HIGHEST) + rel[2, 3]
+    d_m = _sample(D_m, x2, y2)
+    e_depth = jnp.abs(jnp.log(jnp.maximum(z_nm, 1e-6) / jnp.maximum(d_m, 1e-6)))
+
+    n_ok = jnp.sum(valid)
+    med_f = jnp.nanmedian(jnp.where(valid, e_flow, jnp.nan))
+    med_d = jnp.nanmedian(jnp.where(valid, e_depth, jnp.nan))
+    vote = e_flow > cfg.alpha * jnp.maximum(med_f, cfg.min_flow_scale)
+    if cfg.beta > 0:
+        vote = vote | (e_depth > cfg.beta * jnp.maximum(med_d, cfg.min_depth_scale))
+    enough = n_ok >= cfg.min_valid
+    valid = valid & enough
+    inside = inside & enough
+    return vote & valid, valid, vote & inside, inside
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "n_frames"))
+def _chunk_votes(acc, geo, ei, ej, use_i, use_j, fij, fji, cfg, n_frames):
+    """Accumulate one chunk of B edges into acc = 4 x (N, H, W): votes / valid maps, with and without FB check.
+
+    geo = (D_i, D_j (B, H, W), K_i, K_j (B, 3, 3), T_i, T_j (B, 4, 4)): the geometry the ego flow is built from
+    (global solution, or each pair's own PairViewer estimate); ei, ej (B,) source frames; use_* (B,) float weights.
+    """
+    Di, Dj, Ki, Kj, Ti, Tj = geo
+    one = jax.vmap(lambda a, b, c, d, e, f, g, h: _one_direction(a, b, c, d, e, f, g, h, cfg))
+    out_i = one(Di, Dj, Ki, Kj, Ti, Tj, fij, fji)
+    out_j = one(Dj, Di, Kj, Ki, Tj, Ti, fji, fij)
+    wi = use_i[:, None, None]
+    wj = use_j[:, None, None]
+    return tuple(a + jax.ops.segment_sum(x * wi, ei, n_frames) + jax.ops.segment_sum(y * wj, ej, n_frames)
+                 for a, x, y in zip(acc, out_i, out_j))
+
+
+@functools.partial(jax.jit, static_argnames=("iters",))
+def _opening(m, iters: int):
+    """(N, H, W) bool 3x3 opening (iters erosions, then iters dilations); outside the image counts as
+    foreground for the erosion, so objects cut by the border are not eaten from it."""
+    x = m.astype(jnp.float32)
+    for op, init in [(jax.lax.min, 1.0)] * iters + [(jax.lax.max, 0.0)] * iters:
+        x = jax.lax.reduce_window(x, init, op, (1, 3, 3), (1, 1, 1), "SAME")
+    return x > 0.5
+
+
+def _window_counts(n: int, k: int) -> np.ndarray:
+    """(n,) number of in-range samples of a centred k-window (border normalisation of the box filter)."""
+    i = np.arange(n)
+    return (np.minimum(i + k // 2, n - 1) - np.maximum(i - k // 2, 0) + 1).astype(np.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def _box_sum(x, k: int):
+    """(N, H, W) sum over a k x k window (zero padding)."""
+    pad = [(0, 0), (k // 2, k // 2), (k // 2, k // 2)]
+    return jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, k, k), (1, 1, 1), pad)
+
+
+def _box_mean(x, k: int):
+    """(N, H, W) mean over a k x k window, normalised by the in-image count at the borders.
+
+    The counts come from numpy: XLA would constant-fold a reduce_window over a constant, which takes minutes.
+    """
+    H, W = x.shape[-2:]
+    return _box_sum(x, k) / jnp.asarray(np.outer(_window_counts(H, k), _window_counts(W, k)))
+
+
+def update_masks_global(c2w, K, depths, flow_ij, flow_ji, edges, init_masks=None,
+                        cfg: GlobalMaskConfig | None = None) -> GlobalMasks:
+    """Dynamic masks from the global solution, OR-ed into ``init_masks``.
+
+    c2w (N, 4, 4) camera-to-world, K (N, 3, 3) (or (3, 3) shared), depths (N, H, W) z-depth,
+    flow_ij / flow_ji (E, 2, H, W) optical flows of edges (E, 2) (flow_ij[e]: i_e -> j_e, (dx, dy)),
+    init_masks (N, H, W) bool or None (then the result is the global test alone).
+    """
+    cfg = cfg or GlobalMaskConfig()
+    D = jnp.asarray(depths, jnp.float32)
+    if D.ndim != 3:
+        raise ValueError(f"update_masks_global: depths must be (N, H, W), got {D.shape}")
+    N, H, W = D.shape
+    T = jnp.asarray(c2w, jnp.float32)
+    Km = jnp.asarray(K, jnp.float32)
+    if Km.shape == (3, 3):
+        Km = jnp.broadcast_to(Km, (N, 3, 3))
+    if T.shape != (N, 4, 4) or Km.shape != (N, 3, 3):
+        raise ValueError(f"update_masks_global: need c2w ({N}, 4, 4) and K ({N}, 3, 3), got {T.shape}, {Km.shape}")
+    edges = np.asarray(edges)
+    E = len(edges)
+    fij, fji = np.asarray(flow_ij), np.asarray(flow_ji)
+    if fij.shape != (E, 2, H, W) or fji.shape != (E, 2, H, W):
+        raise ValueError(f"update_masks_global: flows must be ({E}, 2, {H}, {W}), got {fij.shape}, {fji.shape}")
+    if init_masks is not None:
+        init_masks = np.asarray(init_masks, bool)
+        if init_masks.shape != (N, H, W):
+            raise ValueError(f"update_masks_global: init_masks must be ({N}, {H}, {W}), got {init_masks.shape}")
+    idx, use_i, use_j = directed_maps(edges, N, cfg.max_offset)
+
+    def geometry(e):
+        i, j = jnp.asarray(edges[e, 0]), jnp.asarray(edges[e, 1])
+        return D[i], D[j], Km[i], Km[j], T[i], T[j]
+
+    return _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, (N, H, W), init_masks, cfg)
+
+
+def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks, cfg) -> GlobalMasks:
+    """Chunked accumulation over the edges idx; geometry(e (B,) edge indices) -> the ``geo`` tuple of _chunk_votes."""
+    N = shape[0]
+    acc = tuple(jnp.zeros(shape, jnp.float32) for _ in range(4))
+    B = cfg.chunk
+    for s in range(0, len(idx), B):
+        sl = np.arange(s, s + B)
+        real = sl < len(idx)
+        sl = np.minimum(sl, len(idx) - 1)  # pad the last chunk (weight 0) so every chunk compiles once
+        e = idx[sl]
+        acc = _chunk_votes(acc, geometry(e), jnp.asarray(edges[e, 0]), jnp.asarray(edges[e, 1]),
+                                jnp.asarray(use_i[sl] & real, jnp.float32), jnp.asarray(use_j[sl] & real, jnp.float32),
+                                jnp.asarray(fij[e], jnp.float32), jnp.asarray(fji[e], jnp.float32), cfg, N)
+    num, den, num_any, den_any = acc
+    score = jnp.where(den > 0, num / jnp.maximum(den, 1.0), 0.0)
+    # no FB-consistent map at all: mostly fast movers (their flow is the hard part) and occlusions, so these
+    # pixels vote with every in-image map rather than being declared static (bench: +0.09 IoU on the first 8
+    # frames of room_orbit, -0.03 on street_walk)
+    score_any = jnp.where(den_any > 0, num_any / jnp.maximum(den_any, 1.0), 0.0)
+    score = jnp.where(den > 0, score, score_any)
+    if cfg.smooth > 1:
+        score = _box_mean(score, cfg.smooth)
+    glob = np.asarray(_opening(score > cfg.vote, cfg.open_iters))
+    out = glob if init_masks is None else glob | init_masks
+    return GlobalMasks(masks=out, global_masks=glob, score=np.asarray(score), n_valid=np.asarray(den))
+
+
+def robust_self_masks(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, flow_ij, flow_ji, n_frames: int,
+                      cfg: GlobalMaskConfig | None = None, pnp: str = "jax", min_conf_thr: float = 3.0) -> np.ndarray:
+    """Robust initial masks S_t (default mode): the vote of :func:`update_masks_global` on each pair's own
+    PairViewer poses and depths (PIPELINE §5.6 geometry) instead of the official min-max normalised average.
+
+    pred*: (E, H, W[, 3]) in the symmetrised make_pairs layout; flows (E, 2, H, W). Returns (N, H, W) bool.
+    """
+    from monst3r_jax.geometry.motion import check_symmetric_edges
+    from monst3r_jax.geometry.pair_viewer import pair_viewer
+
+    cfg = cfg or SELF_MASK_CONFIG
+    fwd = check_symmetric_edges(edges)
+    half = len(fwd)
+    p1, c1, p2, c2 = (np.asarray(a) for a in (pred1_pts, pred1_conf, pred2_pts, pred2_conf))
+    E, H, W = p1.shape[:3]
+    fij, fji = np.asarray(flow_ij), np.asarray(flow_ji)
+    if E != 2 * half or fij.shape != (E, 2, H, W) or fji.shape != (E, 2, H, W):
+        raise ValueError(f"robust_self_masks: need {2 * half} predictions and flows ({2 * half}, 2, H, W); got "
+                         f"{p1.shape}, {fij.shape}, {fji.shape}")
+    idx, use_i, use_j = directed_maps(fwd, n_frames, cfg.max_offset)
+
+    def geometry(e):
+        # (B, 2, ...): index 0 = edge (i, j), 1 = its mirror (j, i); the pair's world is one of the two cameras
+        pv = pair_viewer(*(np.stack([a[e], a[e + half]], axis=1) for a in (p1, c1, p2, c2)), pnp=pnp,
+                         min_conf_thr=min_conf_thr)
+        return pv.depth[:, 0], pv.depth[:, 1], pv.K[:, 0], pv.K[:, 1], pv.c2w[:, 0], pv.c2w[:, 1]
+
+    return _vote_masks(idx, use_i, use_j, fwd, fij[:half], fji[:half], geometry, (n_frames, H, W), None, cfg).masks
