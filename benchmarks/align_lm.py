@@ -53,7 +53,17 @@ def run_scene(scene: str, args) -> dict:
     p0 = init_params(pairs, off, cfg)
     t_load = time.perf_counter() - t0
     t0 = time.perf_counter()
-    p, info = solve_lm(p0, data, cfg, LMConfig(max_iters=args.iters, lam0=args.lam0), verbose=args.verbose)
+    per_it = []
+
+    def cb(it, p, row):  # metrics per iteration (off the clock only roughly: they are cheap)
+        if args.per_iter:
+            m = _metrics(cam_to_world(p), depths(p), gt)
+            per_it.append(m)
+            print(f"  it {it}: obj {row['objective']:.5f} ate {m['ate']:.4f} absrel_s {m['absrel_s']:.5f} "
+                  f"absrel_ss {m['absrel_ss']:.5f} t {row['time']:.1f}s", flush=True)
+
+    lmc = LMConfig(max_iters=args.iters, lam0=args.lam0, **({"rtol": args.rtol} if args.rtol is not None else {}))
+    p, info = solve_lm(p0, data, cfg, lmc, verbose=args.verbose, callback=cb)
     jax.block_until_ready(p)
     wall = time.perf_counter() - t0
     final = float(jax.jit(objective, static_argnums=(2, 3))(p, data, cfg, cfg.flow_start_iter)[0])
@@ -76,6 +86,8 @@ def main():
     ap.add_argument("--cache", default="/tmp/monst3r_align_bench", help="where exported pairs files go")
     ap.add_argument("--lam0", type=float, default=LMConfig.lam0, help="initial Marquardt damping")
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--per-iter", action="store_true", help="print ATE / AbsRel after every iteration")
+    ap.add_argument("--rtol", type=float, default=None, help="LM stopping tolerance (default: LMConfig.rtol)")
     args = ap.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; LM max {args.iters} iterations")
     cols = ("scene", "E", "iters", "accepted", "obj0", "obj", "obj_off", "ate", "ate_off", "rpe_t", "rpe_t_off",

@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 1
+    from monst3r_jax.jit import enable_compilation_cache
+
+    enable_compilation_cache()
     try:
         return int(args._run(args) or 0)
     except (UserError, FileNotFoundError, FileExistsError, ValueError) as e:

@@ -19,6 +19,28 @@ import jax
 
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_xnnpack": False}
 
+# Named XLA:CPU option sets for side-by-side benchmarks (``--xla default,tuned,...`` in benchmarks/).
+# None = the backend's defaults (plain jax.jit).
+OPTION_SETS: dict[str, dict | None] = {
+    "default": None,
+    "tuned": CPU_OPTIONS,
+    "no_ynn": {"xla_cpu_experimental_ynn_fusion_type": ""},
+    "no_xnnpack": {"xla_cpu_use_xnnpack": False},
+    "no_xnn_fusion": {"xla_cpu_experimental_xnn_fusion_type": ""},
+    "tuned_no_xnn_fusion": {**CPU_OPTIONS, "xla_cpu_experimental_xnn_fusion_type": ""},
+    "onednn": {"xla_cpu_use_onednn": True},
+    "fast_math": {"xla_cpu_enable_fast_math": True},
+}
+
+
+def option_sets(spec: str) -> dict[str, dict | None]:
+    """'default,tuned' -> {name: options} from OPTION_SETS; unknown names raise a one-line ValueError."""
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    bad = [n for n in names if n not in OPTION_SETS]
+    if bad or not names:
+        raise ValueError(f"unknown XLA option set(s) {bad or spec!r}; choose from {', '.join(OPTION_SETS)}")
+    return {n: OPTION_SETS[n] for n in names}
+
 
 def compiler_options() -> dict | None:
     if os.environ.get("MONST3R_JAX_DEFAULT_XLA", "") not in ("", "0"):
@@ -26,20 +48,44 @@ def compiler_options() -> dict | None:
     return dict(CPU_OPTIONS) if jax.default_backend() == "cpu" else None
 
 
-def tuned_jit(fun=None, **jit_kwargs):
+def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, **jit_kwargs):
     """Decorator like ``jax.jit`` (same keyword arguments); the backend is looked up at the first call,
-    so importing a module that uses it does not initialise JAX."""
+    so importing a module that uses it does not initialise JAX. ``extra_cpu_options`` are added to
+    CPU_OPTIONS for this function only (CPU backend only, like them)."""
     if fun is None:
-        return functools.partial(tuned_jit, **jit_kwargs)
+        return functools.partial(tuned_jit, extra_cpu_options=extra_cpu_options, **jit_kwargs)
     cache: dict = {}
+
+    def get():
+        if "jit" not in cache:
+            opts = compiler_options()
+            if opts is not None and extra_cpu_options:
+                opts = {**opts, **extra_cpu_options}
+            cache["jit"] = jax.jit(fun, compiler_options=opts, **jit_kwargs)
+        return cache["jit"]
 
     @functools.wraps(fun)
     def wrapped(*args, **kwargs):
-        f = cache.get("jit")
-        if f is None:
-            f = cache["jit"] = jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs)
-        return f(*args, **kwargs)
+        return get()(*args, **kwargs)
 
-    wrapped.lower = lambda *a, **k: (cache.get("jit") or cache.setdefault(
-        "jit", jax.jit(fun, compiler_options=compiler_options(), **jit_kwargs))).lower(*a, **k)
+    wrapped.lower = lambda *a, **k: get().lower(*a, **k)
     return wrapped
+
+
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Turn on JAX's persistent compilation cache (compiled programs reused by later processes with the same
+    shapes: the alignment's LM step takes ~15-25 s to compile on a 2-core CPU, seconds to load).
+
+    ``path`` or ``$MONST3R_JAX_CACHE`` or ``~/.cache/monst3r_jax/xla``; ``MONST3R_JAX_CACHE=off`` disables it.
+    Called by the CLI; a library user calls it (or sets ``jax_compilation_cache_dir``) explicitly.
+    Returns the directory used, or None when disabled."""
+    path = path or os.environ.get("MONST3R_JAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                                        "monst3r_jax", "xla")
+    if path.lower() in ("off", "0", "none", ""):
+        return None
+    if jax.config.jax_compilation_cache_dir:  # the user configured one already
+        return jax.config.jax_compilation_cache_dir
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path

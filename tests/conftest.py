@@ -4,6 +4,8 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ["JAX_PLATFORMS"] = "cpu"
+# the CLI turns on a persistent XLA cache in ~/.cache; tests stay hermetic (tests/test_jit.py checks the cache)
+os.environ.setdefault("MONST3R_JAX_CACHE", "off")
 
 import pathlib  # noqa: E402
 

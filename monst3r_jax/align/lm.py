@@ -58,6 +58,10 @@ from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.robust import masked_smooth_l1_parts
 from monst3r_jax.jit import tuned_jit
 
+# LLVM -O1 for the two LM programs: compiles 1.6x faster (26 -> 17 s for the room_orbit step, loaded machine) and
+# ran no slower side by side (13.1 vs 16.9 s per step); the big fusions gain nothing from -O2's extra passes
+_LM_CPU = {"xla_backend_optimization_level": 1}
+
 
 @dataclasses.dataclass(frozen=True)
 class LMConfig:
@@ -67,9 +71,11 @@ class LMConfig:
     eps: float = 1e-6  # IRLS norm floor (scene units)
     with_flow: bool | None = None  # None: the flow term whenever the data/config have one
     fixed_frame: int | None = None  # gauge frame; None = smallest stored translation
-    # stop after an accepted step with relative decrease below this. 1e-3: on the bench scenes the poses and
-    # depths stop improving (ATE/AbsRel vs ground truth) well before the objective's last 0.1 % (BENCHMARKS.md)
-    rtol: float = 1e-3
+    # Early stopping: stop after an accepted step whose relative decrease is below this. On the bench scenes the
+    # poses and depths vs ground truth are best after 2-4 iterations and then get slightly WORSE while the
+    # objective creeps down its last 0.1 % (the predictions' noise gets fitted; BENCHMARKS.md, per-iteration
+    # table). 1e-2 stops there; use ~1e-6 to converge the objective itself.
+    rtol: float = 1e-2
     max_depth_step: float | None = 1.0  # per-pixel trust region on the log-depth step (lm_schur.lm_direction)
     max_rejects: int = 5  # stop after this many consecutive rejected steps (round-off floor reached)
     # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries
@@ -99,7 +105,7 @@ def _flow_stats(params: AlignParams, data: AlignData, cfg: AlignConfig):
     return jnp.sum(jax.lax.map(chunk, xs), 0)
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow"))
+@tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU)
 def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     """(objective with the held gate, official objective, flow_i + flow_j)."""
     total, terms = objective(params, data, cfg, epoch=cfg.flow_start_iter if with_flow else 0)
@@ -111,7 +117,7 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     return held, total, flow
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"))
+@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"), extra_cpu_options=_LM_CPU)
 def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated,
           max_dl=None, tile=None):
     """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays."""
@@ -131,12 +137,15 @@ def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fix
 
 
 def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig = LMConfig(),
-             max_iters: int | None = None, verbose: bool = False, frozen_frames=None, freeze_focal: bool = False):
+             max_iters: int | None = None, verbose: bool = False, frozen_frames=None, freeze_focal: bool = False,
+             callback=None):
     """Minimise the official objective from ``params`` with IRLS-LM. Returns ``(params, info)``.
 
     ``frozen_frames``: frame indices (or an (N,) bool mask) whose pose AND depths are held at their values in
     ``params`` (window-wise mode's overlap frames, preset frames); they also fix the rigid gauge, so no gauge
     frame is held then. ``freeze_focal``: hold the (shared) focal (preset intrinsics).
+    ``callback(it, params, row)``: called after every iteration with the current (accepted) parameters and
+    that iteration's history row (dict), e.g. to log metrics per iteration or to show progress.
 
     info: per iteration (numpy arrays) objective (held-gate value after the iteration), objective_official,
     damping (lam used), accepted, rho, step_cam (||dc||), step_depth (max |dl|), pred (model decrease),
@@ -216,6 +225,8 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
                      ("step_cam", float(sc)), ("step_depth", float(sd)), ("pred", pred),
                      ("time", time.perf_counter() - t0)):
             hist[k].append(v)
+        if callback is not None:
+            callback(it, params, {k: v[-1] for k, v in hist.items()})
         if verbose:
             print(f"lm it {it:3d} obj {cur:.8f} lam {hist['damping'][-1]:.2e} rho {rho:+.3f} "
                   f"{'acc' if ok else 'rej'} |dc| {float(sc):.2e} |dl| {float(sd):.2e}", flush=True)

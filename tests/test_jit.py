@@ -1,0 +1,46 @@
+"""monst3r_jax.jit: per-function XLA:CPU options give the same numbers; the persistent cache is written."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from monst3r_jax.jit import compiler_options, tuned_jit
+
+
+def test_tuned_jit_matches_plain_jit_and_uses_the_options():
+    def f(x, w):
+        return jnp.tanh(x @ w).sum(0) * jnp.exp(-x[0])
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (64, 96))
+    w = jax.random.normal(jax.random.PRNGKey(1), (96, 96))
+    g = tuned_jit(f, extra_cpu_options={"xla_backend_optimization_level": 1})
+    xd, wd = np.asarray(x, np.float64), np.asarray(w, np.float64)
+    ref = np.tanh(xd @ wd).sum(0) * np.exp(-xd[0])  # float64 reference; both float32 GEMM paths within 1e-5
+    for out in (g(x, w), jax.jit(f)(x, w)):
+        np.testing.assert_allclose(np.asarray(out, np.float64), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    assert compiler_options() is not None  # CPU backend in the tests
+    assert g.lower(x, w).compile() is not None
+
+
+def test_enable_compilation_cache_writes_entries(tmp_path):
+    code = ("import jax, jax.numpy as jnp; from monst3r_jax.jit import enable_compilation_cache;"
+            "import sys; d = enable_compilation_cache(sys.argv[1]); jax.config.update("
+            "'jax_persistent_cache_min_compile_time_secs', 0.0);"
+            "print(d); print(float(jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((8, 8))).sum()))")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("MONST3R_JAX_CACHE", None)
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "xla")], env=env, capture_output=True,
+                         text=True, check=True).stdout.split()
+    assert out[0] == str(tmp_path / "xla")
+    np.testing.assert_allclose(float(out[1]), 64 * 8 * np.sin(1.0), rtol=1e-6)
+    assert any((tmp_path / "xla").iterdir())  # a compiled program was stored
+    env["MONST3R_JAX_CACHE"] = "off"
+    off = subprocess.run([sys.executable, "-c", "from monst3r_jax.jit import enable_compilation_cache as e;"
+                          "print(e())"], env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert off == "None"
