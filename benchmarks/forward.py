@@ -3,6 +3,7 @@
     python benchmarks/forward.py                       # full size, 288x512, float32 (slow: minutes)
     python benchmarks/forward.py --config tiny_dpt     # smoke run
     python benchmarks/forward.py --video 6             # encode once per frame vs per pair, swinstride-5 graph
+    python benchmarks/forward.py --xla default,tuned   # XLA:CPU option sets side by side (alternating calls)
 
 Random-init params (the values do not change the cost). Reports the first call (trace + compile +
 run), the median of >= 3 timed runs, peak RSS, and the achieved GFLOP/s (analytic FLOP count of the
@@ -119,6 +120,11 @@ def main(argv=None) -> int:
     ap.add_argument("--graph", default="swinstride-5", help="scene graph for --video")
     ap.add_argument("--batch-size", type=int, default=2, help="pairwise_inference batch size for --video")
     ap.add_argument("--project", type=int, default=65, help="--video: extrapolate the ratio to this many frames")
+    ap.add_argument("--xla", default=None, metavar="SETS",
+                    help="XLA:CPU option sets (monst3r_jax.jit.OPTION_SETS), e.g. 'default,tuned': with several, "
+                         "each is compiled in this process and the timed calls alternate (side-by-side ratios)")
+    ap.add_argument("--xla-default", action="store_true",
+                    help="plain jax.jit with the backend's default options (same as --xla default)")
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error("--runs must be >= 1")
@@ -146,7 +152,19 @@ def main(argv=None) -> int:
     a, b = (rng.uniform(-1, 1, size=(1, h, w, 3)).astype(np.float32) for _ in range(2))
     img1, img2 = jnp.asarray(np.concatenate([a, b])), jnp.asarray(np.concatenate([b, a]))
     ts = np.array([[h, w]] * 2, np.int32)
-    fwd = jax.jit(lambda p, x, y: model.apply({"params": p}, x, y, ts, ts, symmetrized=True))
+    from monst3r_jax.jit import option_sets
+
+    fn = lambda p, x, y: model.apply({"params": p}, x, y, ts, ts, symmetrized=True)
+    if args.xla_default or args.xla:
+        try:
+            sets = option_sets("default" if args.xla_default else args.xla)
+        except ValueError as e:
+            ap.error(str(e))
+        if len(sets) > 1:
+            return compare_xla(args, cfg, sets, fn, params, img1, img2)
+        fwd = jax.jit(fn, compiler_options=next(iter(sets.values())))
+    else:  # as inference.py: the network keeps XLA:CPU's defaults (BENCHMARKS.md, "XLA:CPU compiler options")
+        fwd = jax.jit(fn)
 
     t0 = time.perf_counter()
     jax.block_until_ready(fwd(params, img1, img2))
@@ -177,6 +195,40 @@ def main(argv=None) -> int:
     print(f"| float32 3072^3 matmul, same process | {mm:.1f} GFLOP/s |")
     print(f"| achieved / matmul | {flops / med / 1e9 / mm:.0%} |")
     print(f"| peak RSS | {rss_gib:.2f} GiB |")
+    return 0
+
+
+def compare_xla(args, cfg, sets: dict, fn, params, img1, img2) -> int:
+    """Each option set compiled in this process; timed calls alternate set by set for `args.runs` rounds,
+    so the ratios share the (shared, loaded) machine's conditions."""
+    fwds, first, outs = {}, {}, {}
+    for name, opts in sets.items():
+        fwds[name] = jax.jit(fn, compiler_options=opts)
+        t0 = time.perf_counter()
+        outs[name] = jax.block_until_ready(fwds[name](params, img1, img2))
+        first[name] = time.perf_counter() - t0
+        print(f"[progress] {name}: first call {first[name]:.1f} s", file=sys.stderr, flush=True)
+    times = {n: [] for n in sets}
+    for r in range(args.runs):
+        for name in sets:
+            t0 = time.perf_counter()
+            jax.block_until_ready(fwds[name](params, img1, img2))
+            times[name].append(time.perf_counter() - t0)
+            print(f"[progress] round {r}: {name} {times[name][-1]:.2f} s", file=sys.stderr, flush=True)
+    ref = next(iter(sets))
+    leaves = {n: jax.tree.leaves(o) for n, o in outs.items()}
+    print(f"\n### XLA:CPU option sets side by side: {args.config}, {args.height}x{args.width}, 1 symmetrized pair "
+          f"(B=2), {args.dtype}, {args.runs} alternating rounds, load average at end {os.getloadavg()[0]:.1f}\n")
+    print(f"| option set | first call (s) | timed runs (s) | min (s) | median (s) | {ref} / set (median) | "
+          f"{ref} / set (min) | max rel. diff vs {ref} |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name in sets:
+        t = times[name]
+        diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / (np.abs(np.asarray(b)).max() + 1e-30))
+                   for a, b in zip(leaves[name], leaves[ref]))
+        print(f"| {name} `{sets[name]}` | {first[name]:.1f} | {', '.join(f'{x:.2f}' for x in t)} | {min(t):.2f} | "
+              f"{statistics.median(t):.2f} | {statistics.median(times[ref]) / statistics.median(t):.2f}x | "
+              f"{min(times[ref]) / min(t):.2f}x | {diff:.1e} |")
     return 0
 
 

@@ -11,6 +11,8 @@ pair scale. Both methods get the same hypothesis count (cv2 ``iterationsCount``,
     python benchmarks/pnp.py                      # 600 pairs at 144x256, counts 10 and 100
     python benchmarks/pnp.py --pairs 60 --iters 100   # quick
     python benchmarks/pnp.py --upsample 2         # 288x512 (pointmaps bilinearly resampled, focal x 2)
+    python benchmarks/pnp.py --xla default,tuned  # XLA:CPU option sets side by side (alternating rounds)
+    python benchmarks/pnp.py --xla-default        # plain jax.jit (the package default is jit.compiler_options())
 
 Runs unchanged on GPU (JAX picks the default backend; cv2 is always CPU).
 """
@@ -20,7 +22,9 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib.util
+import os
 import pathlib
+import statistics
 import time
 
 import cv2
@@ -29,6 +33,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.geometry.pnp import pnp_ransac
+from monst3r_jax.jit import OPTION_SETS, compiler_options
+
+
+def option_sets(spec):
+    """--xla value -> {name: options}; None = the package's own choice, reported under the name 'package'."""
+    from monst3r_jax.jit import option_sets as parse
+
+    if spec is None:
+        opts = compiler_options()
+        name = next((n for n, o in OPTION_SETS.items() if o == opts), "package")
+        return {name: opts}
+    return parse(spec)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 BENCH = REPO.parent / "shared" / "bench"
@@ -86,42 +102,41 @@ def pose_errors(c2w, gt):
     return np.degrees(np.arccos(cos)), np.linalg.norm(c2w[:, :3, 3] - gt[:, :3, 3], axis=-1)
 
 
-def run_cv2(pts, msk, focal, iters, repeats=1):
+def run_cv2(pts, msk, focal, iters):
+    """One pass of the cv2 loop -> c2w (B, 4, 4), success (B,), seconds (deterministic: same result each pass)."""
     B, H, W = msk.shape
     yy, xx = np.mgrid[:H, :W]
     pix = np.stack([xx, yy], -1).astype(np.float32)
-    times = []
-    for _ in range(repeats):  # identical results each time (cv2's RANSAC is deterministic)
-        out = np.tile(np.eye(4), (B, 1, 1))
-        ok = np.zeros(B, bool)
-        t0 = time.perf_counter()
-        for b in range(B):
-            m = msk[b]
-            if m.sum() < 4:
-                continue
-            K = np.array([[focal[b], 0, W / 2], [0, focal[b], H / 2], [0, 0, 1]], np.float32)
-            s, rv, tv, _ = cv2.solvePnPRansac(pts[b][m], pix[m], K, None, iterationsCount=iters,
-                                              reprojectionError=5.0, flags=cv2.SOLVEPNP_SQPNP)
-            if s:
-                w2c = np.eye(4)
-                w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rv)[0], tv[:, 0]
-                out[b], ok[b] = np.linalg.inv(w2c), True
-        times.append(time.perf_counter() - t0)
-    return out, ok, min(times)
+    out = np.tile(np.eye(4), (B, 1, 1))
+    ok = np.zeros(B, bool)
+    t0 = time.perf_counter()
+    for b in range(B):
+        m = msk[b]
+        if m.sum() < 4:
+            continue
+        K = np.array([[focal[b], 0, W / 2], [0, focal[b], H / 2], [0, 0, 1]], np.float32)
+        s, rv, tv, _ = cv2.solvePnPRansac(pts[b][m], pix[m], K, None, iterationsCount=iters,
+                                          reprojectionError=5.0, flags=cv2.SOLVEPNP_SQPNP)
+        if s:
+            w2c = np.eye(4)
+            w2c[:3, :3], w2c[:3, 3] = cv2.Rodrigues(rv)[0], tv[:, 0]
+            out[b], ok[b] = np.linalg.inv(w2c), True
+    return out, ok, time.perf_counter() - t0
 
 
-def run_jax(pts, msk, focal, iters, chunk, repeats=1, **kwargs):
+def jax_solver(pts, msk, focal, iters, chunk, compiler_options=None, **kwargs):
+    """-> run() that solves every pair in jitted vmapped chunks and returns (c2w (B, 4, 4) f64, success (B,))."""
     B, H, W = msk.shape
     yy, xx = np.mgrid[:H, :W]
     pix = jnp.asarray(np.stack([xx, yy], -1).reshape(-1, 2), jnp.float32)
     pp = jnp.array([W / 2, H / 2], jnp.float32)
 
-    @jax.jit
     def solve(p, m, f, keys):
         fn = lambda p1, m1, f1, k1: pnp_ransac(p1, pix, m1, f1, pp, k1, num_hypotheses=iters, **kwargs)
         r = jax.vmap(fn)(p, m, f, keys)
         return r.c2w, r.success
 
+    solve = jax.jit(solve, compiler_options=compiler_options)
     keys = jax.random.split(jax.random.key(0), B)
     nb = -(-B // chunk)
     pad = nb * chunk - B  # pad with copies so every chunk has the same shape (one compile)
@@ -129,19 +144,24 @@ def run_jax(pts, msk, focal, iters, chunk, repeats=1, **kwargs):
     M = jnp.asarray(np.concatenate([msk, msk[:pad]]).reshape(nb, chunk, H * W))
     F = jnp.asarray(np.concatenate([focal, focal[:pad]]).reshape(nb, chunk), jnp.float32)
     K = jnp.concatenate([keys, keys[:pad]]).reshape(nb, chunk)
-    t0 = time.perf_counter()
-    jax.block_until_ready(solve(P[0], M[0], F[0], K[0]))
-    t_first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
+
+    def run():
+        outs = jax.block_until_ready([solve(P[c], M[c], F[c], K[c]) for c in range(nb)])
+        c2w = np.concatenate([np.asarray(o[0]) for o in outs])[:B].astype(np.float64)
+        return c2w, np.concatenate([np.asarray(o[1]) for o in outs])[:B]
+
+    def first():
         t0 = time.perf_counter()
-        outs = [solve(P[c], M[c], F[c], K[c]) for c in range(nb)]
-        jax.block_until_ready(outs)
-        times.append(time.perf_counter() - t0)
-    t_steady = min(times)
-    c2w = np.concatenate([np.asarray(o[0]) for o in outs])[:B].astype(np.float64)
-    ok = np.concatenate([np.asarray(o[1]) for o in outs])[:B]
-    return c2w, ok, t_first, t_steady
+        jax.block_until_ready(solve(P[0], M[0], F[0], K[0]))
+        return time.perf_counter() - t0
+
+    return run, first
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
 
 
 def main():
@@ -152,22 +172,50 @@ def main():
     ap.add_argument("--chunk", type=int, default=20, help="pairs per jitted vmapped call")
     ap.add_argument("--repeats", type=int, default=3, help="timing = best of this many runs (both methods)")
     ap.add_argument("--kw", default="{}", help="extra pnp_ransac keyword arguments as a Python dict literal")
+    ap.add_argument("--xla", default=None, metavar="SETS",
+                    help="XLA:CPU option sets (monst3r_jax.jit.OPTION_SETS) to compare side by side, e.g. "
+                         "'default,tuned' (default: the package's choice, monst3r_jax.jit.compiler_options)")
+    ap.add_argument("--xla-default", action="store_true", help="plain jax.jit (same as --xla default)")
     a = ap.parse_args()
+    if a.xla_default:
+        a.xla = "default"
+    try:
+        kw = ast.literal_eval(a.kw)
+        option_sets(a.xla or "default")
+    except (ValueError, SyntaxError) as e:
+        ap.error(str(e))
     t0 = time.perf_counter()
     pts, msk, focal, gt = build_problems(a.pairs, a.upsample)
     B, H, W = msk.shape
     print(f"{B} pairs at {H}x{W}, mask conf>3: median {np.median(msk.mean((1, 2))) * 100:.0f}% of pixels "
           f"(built in {time.perf_counter() - t0:.0f} s); JAX backend: {jax.default_backend()}\n")
-    rows = []
+    sets = option_sets(a.xla)
+    print(f"JAX option sets: {sets}; timings = min / median of {a.repeats} rounds, cv2 and every JAX set "
+          f"alternating within each round (side by side in this process)\n")
+    rows, cmp_rows = [], []
     for it in (int(v) for v in a.iters.split(",")):
-        c_cv, ok_cv, t_cv = run_cv2(pts, msk, focal, it, a.repeats)
-        c_jx, ok_jx, t_first, t_jx = run_jax(pts, msk, focal, it, min(a.chunk, B), a.repeats,
-                                             **ast.literal_eval(a.kw))
-        for name, c, ok, tt, tf in (("cv2 SQPNP loop", c_cv, ok_cv, t_cv, None),
-                                    ("ours jit+vmap", c_jx, ok_jx, t_jx, t_first)):
+        solvers = {n: jax_solver(pts, msk, focal, it, min(a.chunk, B), o, **kw) for n, o in sets.items()}
+        t_first = {n: first() for n, (_, first) in solvers.items()}
+        times = {"cv2": [], **{n: [] for n in sets}}
+        res = {}
+        for _ in range(a.repeats):
+            c_cv, ok_cv, t = run_cv2(pts, msk, focal, it)
+            times["cv2"].append(t)
+            for n, (run, _) in solvers.items():
+                res[n], t = timed(run)
+                times[n].append(t)
+        res["cv2"] = (c_cv, ok_cv)
+        t_cv = min(times["cv2"])
+        for name in ("cv2", *sets):
+            c, ok = res[name]
             r, t = pose_errors(c, gt)
-            rows.append((it, name, ok.mean(), np.median(r), np.percentile(r, 90), np.median(t),
-                         np.percentile(t, 90), tt, tf, t_cv / tt))
+            label = "cv2 SQPNP loop" if name == "cv2" else f"ours jit+vmap ({name})"
+            tt = min(times[name])
+            rows.append((it, label, ok.mean(), np.median(r), np.percentile(r, 90), np.median(t),
+                         np.percentile(t, 90), tt, t_first.get(name), t_cv / tt))
+            if name != "cv2":
+                cmp_rows.append((it, name, tt, statistics.median(times[name]), statistics.median(times["cv2"]),
+                                 float(np.abs(c - res[next(iter(sets))][0]).max())))
     print("| N hyp | method | success | rot med (deg) | rot p90 | trans med | trans p90 | time (s) | "
           "first call (s) | speed-up vs cv2 |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -176,8 +224,15 @@ def main():
         print(f"| {it} | {name} | {ok * 100:.1f}% | {rm:.3f} | {r9:.3f} | {tm:.4f} | {t9:.4f} | {tt:.2f} | "
               f"{tf_s} | {sp:.2f}x |")
     print("\ntrans in pointmap units (pair scale applied to the GT); time = all pairs, best of "
-          f"{a.repeats} runs (JAX: steady state, chunks of {min(a.chunk, B)}; first call = compile + one chunk).")
-
+          f"{a.repeats} rounds (JAX: steady state, chunks of {min(a.chunk, B)}; first call = compile + one chunk).")
+    ref = next(iter(sets))
+    print(f"\n| N hyp | JAX set | min (s) | median (s) | cv2 median / median | {ref} / set (median) | "
+          f"max abs c2w diff vs {ref} |")
+    print("|---|---|---|---|---|---|---|")
+    for it, name, tmin, tmed, cvmed, diff in cmp_rows:
+        ref_med = next(r[3] for r in cmp_rows if r[0] == it and r[1] == ref)
+        print(f"| {it} | {name} | {tmin:.2f} | {tmed:.2f} | {cvmed / tmed:.2f}x | {ref_med / tmed:.2f}x | {diff:.1e} |")
+    print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 if __name__ == "__main__":
     main()

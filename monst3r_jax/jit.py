@@ -5,6 +5,11 @@ XNNPACK by default. For the alignment kernels (long pixel axes, many small fused
 GEMMs such as (207, 36864) @ (36864, 207)) both are slower than XLA's own loop emitter and Eigen GEMM
 on the 2-core Xeon we test on: the LM per-frame system ran 1.7x faster without YNN fusions and its
 Schur GEMM 2.2x faster without XNNPACK (measured side by side, `benchmarks/align_lm.py`, BENCHMARKS.md).
+The vmapped PnP-RANSAC gains 1.1-1.5x too (`benchmarks/pnp.py --xla default,tuned`), so its jitted
+entry points (geometry/pair_viewer.py, pipeline.py) use these options. The network forward does not:
+at full size it is neutral within the noise, on small configs YNN fusions are 2x faster, and
+``xla_cpu_use_xnnpack`` / ``xla_cpu_use_onednn`` leave its compiled program unchanged
+(`benchmarks/forward.py --xla default,tuned`; BENCHMARKS.md, "XLA:CPU compiler options").
 The options are applied per function (``jax.jit(..., compiler_options=...)``), never process-wide, and
 only when the default backend is the CPU (on GPU/TPU the function is a plain ``jax.jit``).
 ``MONST3R_JAX_DEFAULT_XLA=1`` turns the tuning off (plain jit everywhere) for comparisons.

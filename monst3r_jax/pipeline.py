@@ -103,8 +103,11 @@ def _batched_pnp():
     import jax
 
     from monst3r_jax.geometry.pnp import fast_pnp
+    from monst3r_jax.jit import compiler_options
 
-    return jax.jit(jax.vmap(lambda p, m, f, k: fast_pnp(p, f, m, key=k), in_axes=(0, 0, None, 0)))
+    # XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (BENCHMARKS.md, "XLA:CPU compiler options")
+    return jax.jit(jax.vmap(lambda p, m, f, k: fast_pnp(p, f, m, key=k), in_axes=(0, 0, None, 0)),
+                   compiler_options=compiler_options())
 
 
 def _feedforward_reconstruction(pairs: PairsData, ref: int) -> Reconstruction:

@@ -44,3 +44,17 @@ def to_device_shared(a):
     import jax
 
     return jax.device_put(aligned(a), may_alias=True)
+
+
+def release_memory() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim``) between pipeline stages.
+
+    Why: XLA's compiler and the stages' temporaries free their memory, but glibc keeps the pages in its
+    arenas, so the process RSS only grows and each stage's peak stacks on the previous ones (measured on the
+    room_orbit alignment: ~300 MB held after one LM compile). No-op where glibc is not available."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

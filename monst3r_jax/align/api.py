@@ -6,8 +6,10 @@ from the pairs, MST initialisation, then the selected solver on the exact offici
 Two modes, decided here:
 * ``parity=True`` (with ``solver='adam'``): the official pipeline, quirks included (stale focal in
   the MST init, min-max normalised self masks, per-iteration flow gating) — for reproducing numbers.
-* ``parity=False`` (default): the MST focal quirk fixed, robust (percentile-normalised) self masks,
-  and ``solver='lm'`` (second-order, far fewer iterations) unless asked otherwise.
+* ``parity=False`` (default): the MST focal quirk fixed, robust self masks (``align.masks.robust_self_masks``),
+  updated after the solve with the global solution (``align.masks.update_masks_global``, the paper's
+  S_global = S_t ∨ [α > ‖F_cam − F_est‖]), and ``solver='lm'`` (second-order, far fewer iterations) unless
+  asked otherwise.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from monst3r_jax.align.objective import make_align_data, objective
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.params import cam_to_world, depths, focal_values, intrinsics
 from monst3r_jax.outputs import unproject_to_world
+from monst3r_jax.utils import release_memory
 
 
 @dataclasses.dataclass
@@ -40,6 +43,7 @@ class AlignResult:
     losses: dict  # final objective terms
     timings: dict  # seconds per stage
     history: dict  # solver history
+    init_dynamic_masks: np.ndarray | None = None  # (N, H, W) bool masks used by the solve (before the global update)
 
 
 def compute_dynamic_masks(pairs: PairsData, cfg: AlignConfig, normalise: str = "minmax", pnp: str = "jax"):
@@ -54,9 +58,22 @@ def compute_dynamic_masks(pairs: PairsData, cfg: AlignConfig, normalise: str = "
 
 def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: str | None = None,
                  parity: bool = False, dynamic_masks: np.ndarray | None = None, flow_backend=None,
-                 lm_iters: int | None = None, progress: bool = True, clean: bool = True) -> AlignResult:
-    """Run the whole global alignment on saved or freshly computed pairwise predictions."""
+                 lm_iters: int | None = None, progress: bool = True, clean: bool = True,
+                 update_masks: bool = True, resolve_masks: bool = False) -> AlignResult:
+    """Run the whole global alignment on saved or freshly computed pairwise predictions.
+
+    Default mode only: when the self masks are computed here (no ``dynamic_masks`` given, none in the pairs
+    file) and ``update_masks``, they are updated with the global solution after the solve (given masks are
+    trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
+    static mask (off by default: see BENCHMARKS.md "Dynamic masks").
+    """
     cfg = config or AlignConfig()
+    if cfg.window_wise:  # long videos: windows with frozen overlap frames (align/window.py)
+        from monst3r_jax.align.window import global_align_windowed
+
+        return global_align_windowed(pairs, cfg, solver=solver, parity=parity, dynamic_masks=dynamic_masks,
+                                     flow_backend=flow_backend, lm_iters=lm_iters, progress=progress, clean=clean,
+                                     update_masks=update_masks)
     solver = solver or ("adam" if parity else "lm")
     if solver not in ("adam", "lm"):
         raise ValueError(f"solver must be 'adam' or 'lm', got {solver!r}")
@@ -70,15 +87,25 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
         fij, fji = backend(pairs.images, pairs.edges)
         pairs = dataclasses.replace(pairs, flow_ij=np.asarray(fij, np.float32), flow_ji=np.asarray(fji, np.float32))
         timings["flow"] = time.perf_counter() - t
+        release_memory()
         t = time.perf_counter()
+    self_masks = False
     if dynamic_masks is None:
         if pairs.dynamic_masks is not None:
             dynamic_masks = pairs.dynamic_masks
         elif use_flow:
-            # parity: the official min-max maps with OpenCV's PnP (the JAX RANSAC samples differently)
-            dynamic_masks = compute_dynamic_masks(pairs, cfg, normalise="minmax" if parity else "percentile",
-                                                  pnp="cv2" if parity else "jax")
+            self_masks = True
+            if parity:  # the official min-max maps with OpenCV's PnP (the JAX RANSAC samples differently)
+                dynamic_masks = compute_dynamic_masks(pairs, cfg, normalise="minmax", pnp="cv2")
+            else:
+                from monst3r_jax.align.masks import SELF_MASK_CONFIG, robust_self_masks
+
+                dynamic_masks = robust_self_masks(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
+                                                  pairs.flow_ij, pairs.flow_ji, pairs.n_frames,
+                                                  dataclasses.replace(SELF_MASK_CONFIG, chunk=cfg.chunk_size),
+                                                  min_conf_thr=cfg.min_conf_thr)
             timings["dynamic_masks"] = time.perf_counter() - t
+            release_memory()
             t = time.perf_counter()
         else:
             dynamic_masks = np.zeros((pairs.n_frames, *pairs.hw), bool)
@@ -86,19 +113,34 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     init = mst_init(pairs, cfg, parity=parity)
     params0 = init.params
     timings["init"] = time.perf_counter() - t
+    release_memory()
     t = time.perf_counter()
     data = make_align_data(pairs, cfg, dynamic_masks=dynamic_masks)
-    if solver == "adam":
-        from monst3r_jax.align.adam import adam_solve
 
-        params, _, hist = adam_solve(params0, data, cfg)
-        hist = {k: np.asarray(v) for k, v in hist.items()}
-    else:
+    def solve(p0, data):
+        if solver == "adam":
+            from monst3r_jax.align.adam import adam_solve
+
+            p, _, h = adam_solve(p0, data, cfg)
+            return p, {k: np.asarray(v) for k, v in h.items()}
         from monst3r_jax.align.lm import LMConfig, solve_lm
 
-        params, hist = solve_lm(params0, data, cfg, LMConfig(), max_iters=lm_iters)
+        return solve_lm(p0, data, cfg, LMConfig(), max_iters=lm_iters)
+
+    params, hist = solve(params0, data)
     jax.block_until_ready(params)
     timings["solve"] = time.perf_counter() - t
+    release_memory()
+    init_masks = dynamic_masks
+    if self_masks and update_masks and not parity:
+        dynamic_masks = _global_mask_update(params, pairs, cfg, init_masks)
+        timings["mask_update"] = time.perf_counter() - t - timings["solve"]
+        if resolve_masks:
+            t = time.perf_counter()
+            data = make_align_data(pairs, cfg, dynamic_masks=dynamic_masks)
+            params, hist = solve(params, data)
+            jax.block_until_ready(params)
+            timings["resolve"] = time.perf_counter() - t
     total, terms = objective(params, data, cfg, epoch=cfg.niter)
     c2w = np.asarray(cam_to_world(params), np.float64)
     k = np.asarray(intrinsics(params), np.float64)
@@ -118,4 +160,15 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     return AlignResult(c2w=c2w, focals=f, intrinsics=k, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d,
                        conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(cam_to_world(params0)),
                        losses={"total": float(total), **{k_: float(v) for k_, v in terms.items()}},
-                       timings=timings, history=hist)
+                       timings=timings, history=hist, init_dynamic_masks=init_masks)
+
+
+def _global_mask_update(params, pairs: PairsData, cfg: AlignConfig, init_masks):
+    """S_t ∨ global test, from the solved poses, intrinsics and depths (align/masks.py)."""
+    from monst3r_jax.align.masks import GlobalMaskConfig, update_masks_global
+
+    k = np.asarray(intrinsics(params), np.float32)
+    if k.shape[0] != pairs.n_frames:
+        k = np.broadcast_to(k, (pairs.n_frames, 3, 3))
+    return update_masks_global(np.asarray(cam_to_world(params)), k, np.asarray(depths(params)), pairs.flow_ij,
+                               pairs.flow_ji, pairs.edges, init_masks, GlobalMaskConfig(chunk=cfg.chunk_size)).masks

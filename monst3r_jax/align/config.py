@@ -34,12 +34,20 @@ class AlignConfig:
     min_conf_thr: float = 3.0  # MST PnP mask (im_conf > thr)
     # --- memory ---
     chunk_size: int = 8  # edges per chunk inside the objective (bounds (E,H,W,.) intermediates)
+    # --- window-wise mode (long videos, align/window.py; official demo defaults) ---
+    window_wise: bool = False
+    window_size: int = 100
+    window_overlap_ratio: float = 0.5
 
     def __post_init__(self):
         if self.schedule not in ("linear", "cosine"):
             raise ValueError(f"AlignConfig.schedule must be 'linear' or 'cosine', got {self.schedule!r}")
         if self.chunk_size < 1:
             raise ValueError(f"AlignConfig.chunk_size must be >= 1, got {self.chunk_size}")
+        if self.window_size < 2:
+            raise ValueError(f"AlignConfig.window_size must be >= 2, got {self.window_size}")
+        if not 0.0 <= self.window_overlap_ratio < 1.0:
+            raise ValueError(f"AlignConfig.window_overlap_ratio must be in [0, 1), got {self.window_overlap_ratio}")
         if self.niter < 0:
             raise ValueError(f"AlignConfig.niter must be >= 0, got {self.niter}")
 

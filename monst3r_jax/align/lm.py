@@ -130,7 +130,7 @@ def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fix
         fl = FlowLin(scale=jnp.where(gated, 0.0, scale).astype(params.log_depth.dtype), pxl_thre=cfg.pxl_thre)
     dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, cfg.temporal_smoothing_weight,
                                        cfg.translation_weight, eps, pose_fixed, max_dl, tile, depth_fixed,
-                                       focal_fixed)
+                                       focal_fixed, cfg.norm_pw_scale)
     trial = retract(params, dc, dl, pose_fixed, cfg.norm_pw_scale)
     trial = trial._replace(focals=jnp.where(focal_fixed, params.focals, trial.focals))
     return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl))

@@ -154,7 +154,7 @@ def _inv_damped(Hdd, lam):
 
 def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, lam,
                  w_t: float, tw: float, eps, pose_fixed, max_dl: float | None = None,
-                 tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None):
+                 tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None, norm_pw_scale: bool = True):
     """Solve the damped IRLS-GN system. Returns (dc_raw (K,), dl (N,H,W), pred (model decrease x A),
     value (IRLS model value x A at the current iterate)).
 
@@ -166,6 +166,10 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     ``pose_fixed`` (N,) bool: frames whose pose is held (the gauge frame, or frozen frames); ``depth_fixed``
     (N,) bool: frames whose depths are held (their pixels are constants: not eliminated, dl = 0);
     ``focal_fixed``: hold the focal.
+    ``norm_pw_scale`` (as in `decode`): with the official geometric-mean normalisation a common shift of the
+    raw log-scales is a null direction of the parameterisation (projected out, sigma_0 held). Without it the
+    raw log-scales are the effective ones: sigma_0 is then held only while no depth is frozen (a free global
+    scale); with frozen depths the common scale is a real unknown and stays free.
 
     ``tile_pixels``: both scans run over (frame, row band) with at most this many pixels per band (every
     quantity is per pixel or a sum over pixels, so the result does not depend on it); it bounds the live
@@ -208,9 +212,13 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     sidx = 6 * N + 1 + 7 * jnp.arange(E) + 6
 
     def proj_vec(v):  # P on the sigma entries
+        if not norm_pw_scale:
+            return v
         return v.at[sidx].add(-jnp.mean(v[sidx]))
 
     def proj_mat(M):
+        if not norm_pw_scale:
+            return M
         M = M.at[:, sidx].add(-jnp.mean(M[:, sidx], 1, keepdims=True))
         return M.at[sidx, :].add(-jnp.mean(M[sidx, :], 0, keepdims=True))
 
@@ -222,7 +230,8 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     rhs = proj_vec(gc - rs)
     fixed = jnp.concatenate([jnp.repeat(jnp.asarray(pose_fixed, bool), 6),
                              jnp.asarray(False if focal_fixed is None else focal_fixed, bool)[None],
-                             jnp.zeros(7 * E, bool)]).at[sidx[0]].set(True)
+                             jnp.zeros(7 * E, bool)])
+    fixed = fixed.at[sidx[0]].set(True if norm_pw_scale else ~jnp.any(dfix))
     S = jnp.where(fixed[:, None] | fixed[None, :], 0.0, S) + jnp.diag(fixed.astype(dt))
     rhs = jnp.where(fixed, 0.0, rhs)
     S = 0.5 * (S + S.T)

@@ -22,6 +22,7 @@ a degree of cv2's on the bench, not bit-exact, bench README §7).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -37,6 +38,7 @@ from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
 from monst3r_jax.geometry.pair_viewer import cv2_pnp
 from monst3r_jax.geometry.pnp import fast_pnp
 from monst3r_jax.geometry.procrustes import rigid_points_registration
+from monst3r_jax.utils import to_device_shared
 
 
 class MSTInit(NamedTuple):
@@ -182,15 +184,30 @@ def mst_init(pairs: PairsData, cfg: AlignConfig | None = None, parity: bool = Tr
                        pnp_frames)
 
 
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _pair_registration(pts1, world, ei, conf1, chunk: int):
+    """Weighted Sim(3) of every edge's view-1 points onto its frame's world points, ``chunk`` edges at a time
+    (a vmap over all E edges held ~5 (E, P, 3) temporaries: +440 MB on room_orbit)."""
+    e = pts1.shape[0]
+    ep = -(-e // chunk) * chunk
+    rows = jnp.minimum(jnp.arange(ep), e - 1).reshape(-1, chunk)  # padding repeats the last edge (dropped)
+
+    def one(r):
+        return jax.vmap(rigid_points_registration)(pts1[r], world[ei[r]], conf1[r])
+
+    s, R, T = jax.lax.map(one, rows)
+    return s.reshape(ep)[:e], R.reshape(ep, 3, 3)[:e], T.reshape(ep, 3)[:e]
+
+
 def _from_pts3d(pairs, cfg, pts3d, poses, focals, tree, scores, pnp_frames) -> MSTInit:
     """Official init_from_pts3d: pair poses by Procrustes, scale normalisation, depths, focal."""
     e_all = pairs.n_edges
     h, w = pairs.hw
     ei = pairs.edges[:, 0]
-    world = jnp.asarray(np.stack(pts3d).astype(np.float32))  # (N, H, W, 3)
-    s, R, T = jax.jit(jax.vmap(rigid_points_registration))(
-        jnp.asarray(pairs.pts1.reshape(e_all, h * w, 3)), world[ei].reshape(e_all, h * w, 3),
-        jnp.asarray(pairs.conf1.reshape(e_all, -1)))
+    world = jnp.asarray(np.stack(pts3d).astype(np.float32)).reshape(-1, h * w, 3)  # (N, P, 3)
+    s, R, T = _pair_registration(to_device_shared(pairs.pts1).reshape(e_all, h * w, 3), world,
+                                 jnp.asarray(ei, jnp.int32), to_device_shared(pairs.conf1).reshape(e_all, -1),
+                                 chunk=cfg.chunk_size)
     k = float(np.exp(np.log(BASE_SCALE) - np.mean(np.log(np.asarray(s, np.float64)))))
     c2w = poses.copy()
     c2w[:, :3, 3] *= k

@@ -21,6 +21,13 @@ def add_parser(sub):
     p.add_argument("--translation-weight", type=float, default=1.0)
     p.add_argument("--temporal-smoothing-weight", type=float, default=0.01)
     p.add_argument("--chunk-size", type=int, default=8, help="edges per chunk inside the objective (memory)")
+    p.add_argument("--window-wise", action="store_true",
+                   help="window-wise alignment for long videos (frozen overlap frames, align/window.py)")
+    p.add_argument("--window-size", type=int, default=100, help="frames per window (window-wise)")
+    p.add_argument("--window-overlap", type=float, default=0.5, help="overlap ratio of consecutive windows")
+    p.add_argument("--prev-output", default=None,
+                   help="continue a previous output folder: its last int(size*overlap) frames are the first frames "
+                        "of --pairs and stay frozen (implies --window-wise)")
     p.add_argument("--tum-standard", action="store_true", help="pred_traj.txt quaternions scalar-last")
     p.add_argument("--overwrite", action="store_true")
     return p
@@ -37,8 +44,16 @@ def run(args) -> int:
     pairs = load_pairs(args.pairs)
     cfg = AlignConfig(niter=args.niter, schedule=args.schedule, lr=args.lr, flow_loss_weight=args.flow_loss_weight,
                       translation_weight=args.translation_weight,
-                      temporal_smoothing_weight=args.temporal_smoothing_weight, chunk_size=args.chunk_size)
-    res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters)
+                      temporal_smoothing_weight=args.temporal_smoothing_weight, chunk_size=args.chunk_size,
+                      window_wise=args.window_wise or args.prev_output is not None, window_size=args.window_size,
+                      window_overlap_ratio=args.window_overlap)
+    if args.prev_output is not None:
+        from monst3r_jax.align.window import global_align_windowed
+
+        res = global_align_windowed(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
+                                    prev_output=args.prev_output)
+    else:
+        res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters)
     rec = Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=res.dynamic_masks, pts3d=res.pts3d,
                          meta={"pairs": pairs.n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},

@@ -117,12 +117,14 @@ def jax_pnp(pts3d, mask, focal, pp, key=None, **kwargs):
 def _jax_pnp_batched():
     """One jitted, vmapped pure-JAX PnP (cached: compiled once per input shape, not per call)."""
     from monst3r_jax.geometry.pnp import fast_pnp
+    from monst3r_jax.jit import compiler_options
 
     def one(p, m, f, pp):
         _, c2w, ok = fast_pnp(p, f, m, pp=pp, key=jax.random.key(0))
         return c2w, ok
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
+    # XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (BENCHMARKS.md, "XLA:CPU compiler options")
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)), compiler_options=compiler_options())
 
 
 _focal_jit = jax.jit(estimate_focal_knowing_depth, static_argnames=("mode", "n_iter"))
