@@ -37,7 +37,8 @@ Design
   the full, unstructured problem (square-root residuals), a reference for small problems only: it cannot
   exploit the diagonal depth block, so its linear solves scale with N H W unknowns.
 
-Gradients w.r.t. the predictions (implicit adjoint through the optimum) are not implemented yet.
+Gradients w.r.t. the predictions (implicit adjoint through the optimum, in this solver's tangent chart with
+the same held gauge coordinates): `align.implicit.aligned_params` / `implicit_attach`.
 """
 
 from __future__ import annotations
