@@ -59,13 +59,14 @@ def compute_dynamic_masks(pairs: PairsData, cfg: AlignConfig, normalise: str = "
 def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: str | None = None,
                  parity: bool = False, dynamic_masks: np.ndarray | None = None, flow_backend=None,
                  lm_iters: int | None = None, progress: bool = True, clean: bool = True,
-                 update_masks: bool = True, resolve_masks: bool = False) -> AlignResult:
+                 update_masks: bool = True, resolve_masks: bool = True) -> AlignResult:
     """Run the whole global alignment on saved or freshly computed pairwise predictions.
 
     Default mode only: when the self masks are computed here (no ``dynamic_masks`` given, none in the pairs
     file) and ``update_masks``, they are updated with the global solution after the solve (given masks are
     trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
-    static mask (off by default: see BENCHMARKS.md "Dynamic masks").
+    static mask (on by default: on the three 24-frame bench scenes it lowers both ATE and AbsRel, e.g.
+    room_orbit 0.0339 -> 0.0329 and 0.0088 -> 0.0079, for ~8 s more; BENCHMARKS.md "Global alignment").
     """
     cfg = config or AlignConfig()
     if cfg.window_wise:  # long videos: windows with frozen overlap frames (align/window.py)
