@@ -18,6 +18,7 @@ import dataclasses
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
@@ -56,29 +57,14 @@ def compute_dynamic_masks(pairs: PairsData, cfg: AlignConfig, normalise: str = "
     return np.asarray(mm.masks)
 
 
-def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: str | None = None,
-                 parity: bool = False, dynamic_masks: np.ndarray | None = None, flow_backend=None,
-                 lm_iters: int | None = None, progress: bool = True, clean: bool = True,
-                 update_masks: bool = True, resolve_masks: bool = True) -> AlignResult:
-    """Run the whole global alignment on saved or freshly computed pairwise predictions.
+def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dynamic_masks, flow_backend,
+                           progress: bool, timings: dict):
+    """The stages before the init, shared by `global_align` and the window-wise driver: optical flow (if the
+    flow term is on and the pairs have none) and the self dynamic masks (official min-max ones in parity mode,
+    ``align.masks.robust_self_masks`` otherwise) unless masks are given or stored in the pairs.
 
-    Default mode only: when the self masks are computed here (no ``dynamic_masks`` given, none in the pairs
-    file) and ``update_masks``, they are updated with the global solution after the solve (given masks are
-    trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
-    static mask (on by default: on the three 24-frame bench scenes it lowers both ATE and AbsRel, e.g.
-    room_orbit 0.0339 -> 0.0329 and 0.0088 -> 0.0079, for ~8 s more; BENCHMARKS.md "Global alignment").
-    """
-    cfg = config or AlignConfig()
-    if cfg.window_wise:  # long videos: windows with frozen overlap frames (align/window.py)
-        from monst3r_jax.align.window import global_align_windowed
-
-        return global_align_windowed(pairs, cfg, solver=solver, parity=parity, dynamic_masks=dynamic_masks,
-                                     flow_backend=flow_backend, lm_iters=lm_iters, progress=progress, clean=clean,
-                                     update_masks=update_masks)
-    solver = solver or ("adam" if parity else "lm")
-    if solver not in ("adam", "lm"):
-        raise ValueError(f"solver must be 'adam' or 'lm', got {solver!r}")
-    timings: dict[str, float] = {}
+    Returns ``(pairs with flows, (N, H, W) bool masks, whether they are self masks)``; adds stage times to
+    ``timings``."""
     t = time.perf_counter()
     use_flow = cfg.flow_loss_weight > 0
     if use_flow and pairs.flow_ij is None:
@@ -107,10 +93,37 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
                                                   min_conf_thr=cfg.min_conf_thr)
             timings["dynamic_masks"] = time.perf_counter() - t
             release_memory()
-            t = time.perf_counter()
         else:
             dynamic_masks = np.zeros((pairs.n_frames, *pairs.hw), bool)
-    dynamic_masks = np.asarray(dynamic_masks, bool)
+    return pairs, np.asarray(dynamic_masks, bool), self_masks
+
+
+def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: str | None = None,
+                 parity: bool = False, dynamic_masks: np.ndarray | None = None, flow_backend=None,
+                 lm_iters: int | None = None, progress: bool = True, clean: bool = True,
+                 update_masks: bool = True, resolve_masks: bool = True) -> AlignResult:
+    """Run the whole global alignment on saved or freshly computed pairwise predictions.
+
+    Default mode only: when the self masks are computed here (no ``dynamic_masks`` given, none in the pairs
+    file) and ``update_masks``, they are updated with the global solution after the solve (given masks are
+    trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
+    static mask (on by default: on the three 24-frame bench scenes it lowers both ATE and AbsRel, e.g.
+    room_orbit 0.0339 -> 0.0329 and 0.0088 -> 0.0079, for ~8 s more; BENCHMARKS.md "Global alignment").
+    """
+    cfg = config or AlignConfig()
+    if cfg.window_wise:  # long videos: windows with frozen overlap frames (align/window.py)
+        from monst3r_jax.align.window import global_align_windowed
+
+        return global_align_windowed(pairs, cfg, solver=solver, parity=parity, dynamic_masks=dynamic_masks,
+                                     flow_backend=flow_backend, lm_iters=lm_iters, progress=progress, clean=clean,
+                                     update_masks=update_masks)
+    solver = solver or ("adam" if parity else "lm")
+    if solver not in ("adam", "lm"):
+        raise ValueError(f"solver must be 'adam' or 'lm', got {solver!r}")
+    timings: dict[str, float] = {}
+    pairs, dynamic_masks, self_masks = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend,
+                                                             progress, timings)
+    t = time.perf_counter()
     init = mst_init(pairs, cfg, parity=parity)
     params0 = init.params
     timings["init"] = time.perf_counter() - t
@@ -138,7 +151,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
         timings["mask_update"] = time.perf_counter() - t - timings["solve"]
         if resolve_masks:
             t = time.perf_counter()
-            data = make_align_data(pairs, cfg, dynamic_masks=dynamic_masks)
+            data = data._replace(static=jnp.asarray(~dynamic_masks))  # only the static mask changes
             params, hist = solve(params, data)
             jax.block_until_ready(params)
             timings["resolve"] = time.perf_counter() - t

@@ -239,7 +239,7 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
       lm_config: ``lm.LMConfig`` for every window (default ``LMConfig()``).
     history: 'windows' (list of (start, opt_start, end)), 'solver' (per-window solver info), 'scale' (log c).
     """
-    from monst3r_jax.align.api import AlignResult, _global_mask_update
+    from monst3r_jax.align.api import AlignResult, _global_mask_update, prepare_flow_and_masks
 
     cfg = config or AlignConfig()
     ws = cfg.window_size if window_size is None else int(window_size)
@@ -278,37 +278,9 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
                     K=np.asarray(k, np.float64), f=float(np.mean((k[:, 0, 0] + k[:, 1, 1]) / 2)))
     plan = window_plan(n, ws, ratio, n_prev)
 
-    use_flow = cfg.flow_loss_weight > 0
-    if use_flow and pairs.flow_ij is None:
-        from monst3r_jax.flow import DISFlow
-
-        backend = flow_backend or DISFlow(progress=progress)
-        fij, fji = backend(pairs.images, pairs.edges)
-        pairs = dataclasses.replace(pairs, flow_ij=np.asarray(fij, np.float32), flow_ji=np.asarray(fji, np.float32))
-        timings["flow"] = time.perf_counter() - t
-        t = time.perf_counter()
-    self_masks = False
-    if dynamic_masks is None:
-        if pairs.dynamic_masks is not None:
-            dynamic_masks = pairs.dynamic_masks
-        elif use_flow:
-            from monst3r_jax.align.api import compute_dynamic_masks
-
-            self_masks = True
-            if parity:
-                dynamic_masks = compute_dynamic_masks(pairs, cfg, normalise="minmax", pnp="cv2")
-            else:
-                from monst3r_jax.align.masks import SELF_MASK_CONFIG, robust_self_masks
-
-                dynamic_masks = robust_self_masks(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
-                                                  pairs.flow_ij, pairs.flow_ji, n,
-                                                  dataclasses.replace(SELF_MASK_CONFIG, chunk=cfg.chunk_size),
-                                                  min_conf_thr=cfg.min_conf_thr)
-            timings["dynamic_masks"] = time.perf_counter() - t
-            t = time.perf_counter()
-        else:
-            dynamic_masks = np.zeros((n, h, w), bool)
-    dynamic_masks = np.asarray(dynamic_masks, bool)
+    pairs, dynamic_masks, self_masks = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend,
+                                                             progress, timings)
+    t = time.perf_counter()
     if dynamic_masks.shape != (n, h, w):
         raise ValueError(f"dynamic_masks must be ({n}, {h}, {w}), got {dynamic_masks.shape}")
 
