@@ -12,8 +12,8 @@ max_depth 70) and the dynamic-mask IoU. Printed next to the official optimiser's
 ``--cache cold`` gives each run an empty XLA compilation cache (first run on a machine), ``warm`` runs once to
 fill a cache and then measures a second process (what a user sees from the second clip of the same size on).
 
-Usage: python benchmarks/align_e2e.py [--scenes room_orbit,street_walk,room_handheld] [--solver lm]
-       [--cache cold|warm] [--frames N] [--work DIR] [--json OUT]
+Usage: python benchmarks/align_e2e.py [--scenes room_orbit,street_walk,room_handheld] [--solver lm|adam]
+       [--parity] [--cache cold|warm] [--frames N] [--work DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -41,11 +41,11 @@ def export(scene: str, work: pathlib.Path, frames: int | None) -> pathlib.Path:
     return out
 
 
-def timed_align(pairs: pathlib.Path, out: pathlib.Path, solver: str, cache: pathlib.Path) -> dict:
+def timed_align(pairs: pathlib.Path, out: pathlib.Path, solver: str, cache: pathlib.Path, parity: bool = False) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ, MONST3R_JAX_CACHE=str(cache))
     cmd = ["/usr/bin/time", "-v", sys.executable, "-m", "monst3r_jax.cli", "align", "--pairs", str(pairs),
-           "--output", str(out), "--solver", solver]
+           "--output", str(out), "--solver", solver] + (["--parity"] if parity else [])
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"align failed ({r.returncode}):\n{r.stderr[-3000:]}")
@@ -69,10 +69,12 @@ def metrics(out: pathlib.Path, scene: str, frames: int | None) -> dict:
     g = gt["depth"][:n].astype(np.float32)
     d = np.asarray(rec.depths, np.float32)
     s = depth_metrics(d, g, align="median", max_depth=70, post_clip_max=70)["abs_rel"]
-    ss = depth_metrics(d, g, align="lad2", max_depth=70, post_clip_max=70)["abs_rel"]
+    dss = depth_metrics(d, g, align="lad2", max_depth=70, post_clip_max=70)
+    ss, d125 = dss["abs_rel"], dss["delta_1_25"]
     dm, gm = np.asarray(rec.dynamic_masks, bool), gt["dynamic_mask"][:n].astype(bool)
     iou = float((dm & gm).sum() / max((dm | gm).sum(), 1))
-    return dict(ate=pm["ate"], rpe_t=pm["rpe_trans"], rpe_r=pm["rpe_rot"], absrel_s=s, absrel_ss=ss, iou=iou)
+    return dict(ate=pm["ate"], rpe_t=pm["rpe_trans"], rpe_r=pm["rpe_rot"], absrel_s=s, absrel_ss=ss, d125_ss=d125,
+                iou=iou)
 
 
 def official(scene: str) -> dict:
@@ -80,7 +82,8 @@ def official(scene: str) -> dict:
     fin = d["metrics"]["final"]
     return dict(wall_s=d["process"]["wall_s"], peak_rss_mb=d["process"]["peak_rss_mb"], ate=fin["pose"]["ATE"],
                 rpe_t=fin["pose"]["RPE_trans"], rpe_r=fin["pose"]["RPE_rot_deg"],
-                absrel_ss=fin["depth"]["scale_shift_lad2"]["Abs Rel"], absrel_s=fin["depth"]["scale_median"]["Abs Rel"])
+                absrel_ss=fin["depth"]["scale_shift_lad2"]["Abs Rel"], absrel_s=fin["depth"]["scale_median"]["Abs Rel"],
+                d125_ss=fin["depth"]["scale_shift_lad2"]["\u03b4 < 1.25"])
 
 
 def main():
@@ -88,6 +91,8 @@ def main():
     ap.add_argument("--scenes", default="room_orbit,street_walk,room_handheld")
     ap.add_argument("--solver", default="lm", choices=("lm", "adam"))
     ap.add_argument("--cache", default="cold", choices=("cold", "warm"))
+    ap.add_argument("--parity", action="store_true",
+                    help="the official algorithm and quirks (`align --parity`: official self masks, Adam 300 it)")
     ap.add_argument("--frames", type=int, default=None, help="first N frames only (export_pairs.py --frames)")
     ap.add_argument("--work", default="/tmp/monst3r_align_e2e")
     ap.add_argument("--json", default=None)
@@ -97,18 +102,19 @@ def main():
     rows = []
     for scene in args.scenes.split(","):
         pairs = export(scene, work, args.frames)
-        cache = work / f"xla_cache_{scene}_{args.solver}"
+        tag = f"{args.solver}{'_parity' if args.parity else ''}"
+        cache = work / f"xla_cache_{scene}_{tag}"
         shutil.rmtree(cache, ignore_errors=True)
-        out = work / f"out_{scene}_{args.solver}"
+        out = work / f"out_{scene}_{tag}"
         if args.cache == "warm":
-            timed_align(pairs, out, args.solver, cache)  # fills the cache
-        run = timed_align(pairs, out, args.solver, cache)
-        row = dict(scene=scene, solver=args.solver, cache=args.cache, **run, **metrics(out, scene, args.frames))
+            timed_align(pairs, out, args.solver, cache, args.parity)  # fills the cache
+        run = timed_align(pairs, out, args.solver, cache, args.parity)
+        row = dict(scene=scene, solver=tag, cache=args.cache, **run, **metrics(out, scene, args.frames))
         if not args.frames:
             row["official"] = official(scene)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    keys = ("wall_s", "peak_rss_mb", "ate", "rpe_t", "rpe_r", "absrel_ss", "absrel_s")
+    keys = ("wall_s", "peak_rss_mb", "ate", "rpe_t", "rpe_r", "absrel_ss", "absrel_s", "d125_ss")
     head = " | ".join(f"{k} (ours / official)" for k in keys)
     print(f"\n| scene | solver | cache | {head} | IoU | wall ratio |")
     print("|" + "---|" * (len(keys) + 5))

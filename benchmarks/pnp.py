@@ -11,6 +11,7 @@ pair scale. Both methods get the same hypothesis count (cv2 ``iterationsCount``,
     python benchmarks/pnp.py                      # 600 pairs at 144x256, counts 10 and 100
     python benchmarks/pnp.py --pairs 60 --iters 100   # quick
     python benchmarks/pnp.py --upsample 2         # 288x512 (pointmaps bilinearly resampled, focal x 2)
+    python benchmarks/pnp.py --seed 1 --pairs 400 # another pair selection (held-out check)
     python benchmarks/pnp.py --xla default,tuned  # XLA:CPU option sets side by side (alternating rounds)
     python benchmarks/pnp.py --xla-default        # plain jax.jit (the package default is jit.compiler_options())
 
@@ -169,6 +170,7 @@ def main():
     ap.add_argument("--pairs", type=int, default=600)
     ap.add_argument("--iters", default="10,100", help="comma-separated hypothesis counts")
     ap.add_argument("--upsample", type=int, default=1, help="2 -> 288x512")
+    ap.add_argument("--seed", type=int, default=0, help="pair selection seed (another seed = a held-out set)")
     ap.add_argument("--chunk", type=int, default=20, help="pairs per jitted vmapped call")
     ap.add_argument("--repeats", type=int, default=3, help="timing = best of this many runs (both methods)")
     ap.add_argument("--kw", default="{}", help="extra pnp_ransac keyword arguments as a Python dict literal")
@@ -185,7 +187,7 @@ def main():
     except (ValueError, SyntaxError) as e:
         ap.error(str(e))
     t0 = time.perf_counter()
-    pts, msk, focal, gt = build_problems(a.pairs, a.upsample)
+    pts, msk, focal, gt = build_problems(a.pairs, a.upsample, a.seed)
     B, H, W = msk.shape
     print(f"{B} pairs at {H}x{W}, mask conf>3: median {np.median(msk.mean((1, 2))) * 100:.0f}% of pixels "
           f"(built in {time.perf_counter() - t0:.0f} s); JAX backend: {jax.default_backend()}\n")

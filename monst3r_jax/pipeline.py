@@ -180,3 +180,30 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
                 **{f"time {k} (s)": f"{v:.2f}" for k, v in times.items()}, **rec.meta,
                 "peak RSS (MB)": f"{peak_rss_mb():.0f}"}
     return rec
+
+
+def single_frame_depth(frames, model, params, batch_size: int = 16, progress: bool = False) -> np.ndarray:
+    """Per-image depth with the official single-frame protocol (``depth_eval.eval_mono_depth``, NYU-v2).
+
+    frames: `Frames` or (N, H, W, 3) uint8, already resized as the eval loads them (512, ``--no_crop``).
+    Returns (N, H, W) float32: the z of the network's view-1 points of each image paired with itself.
+
+    The official code duplicates the image, symmetrises the 2-image pair list and averages pred1's z over
+    the pairs (copy, image) and (image, copy). Both pairs feed the same pixels to both views, so both give
+    the same pred1 and the mean equals the single pair (i, i); no global alignment follows.
+    """
+    from monst3r_jax.inference import pairwise_inference
+
+    if isinstance(frames, Frames):
+        images = frames.normalized()
+    else:
+        arr = np.asarray(frames)
+        if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+            raise InputError(f"frames array must be (N, H, W, 3) uint8, got {arr.shape} {arr.dtype}")
+        images = (arr.astype(np.float32) / 255.0 - 0.5) / 0.5
+    n = len(images)
+    if n == 0:
+        raise InputError("single_frame_depth: no frames")
+    pairs = np.stack([np.arange(n), np.arange(n)], 1)
+    out = pairwise_inference(model, params, images, pairs, batch_size=batch_size, progress=progress)
+    return np.ascontiguousarray(out["pts1"][..., 2], np.float32)

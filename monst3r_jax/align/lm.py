@@ -33,9 +33,10 @@ Design
   (loss < pxl_thre) and the normalising counts are evaluated at the current accepted iterate and held
   fixed while a step is tried (otherwise a step could "win" by pushing the flow term above the gate).
   ``info['objective_official']`` is the un-frozen official value at every accepted iterate.
-* **optimistix.** `solve_lm_optx` (module `lm_optx`) runs the stock ``optimistix.LevenbergMarquardt`` on
-  the full, unstructured problem (square-root residuals), a reference for small problems only: it cannot
-  exploit the diagonal depth block, so its linear solves scale with N H W unknowns.
+* **optimistix.** `solve_lm_optx` (module `lm_optx`) runs the same IRLS outer loop with the stock
+  ``optimistix.GaussNewton`` / ``LevenbergMarquardt`` (``optimistix.least_squares``) on the full,
+  unstructured weighted problem, a reference for small problems only: it cannot exploit the diagonal depth
+  block, so its dense linear solves scale with N H W unknowns.
 
 Gradients w.r.t. the predictions (implicit adjoint through the optimum, in this solver's tangent chart with
 the same held gauge coordinates): `align.implicit.aligned_params` / `implicit_attach`.
@@ -108,26 +109,30 @@ def _flow_stats(params: AlignParams, data: AlignData, cfg: AlignConfig):
 
 @tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU)
 def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
-    """(objective with the held gate, official objective, flow_i + flow_j)."""
+    """(objective with the held gate, official objective, flow_i + flow_j, kept flow elements (2,)).
+
+    The kept counts are the flow normalisers at ``params``: `_step` linearises there with them (they are a
+    by-product of the objective, so the step does not run its own pass over the flows)."""
     total, terms = objective(params, data, cfg, epoch=cfg.flow_start_iter if with_flow else 0)
     base = terms["align_i"] + terms["align_j"] + cfg.temporal_smoothing_weight * terms["temporal"]
+    kept = jnp.stack([terms["flow_kept_i"], terms["flow_kept_j"]])
     if not with_flow:
-        return base, total, jnp.zeros_like(total)
+        return base, total, jnp.zeros_like(total), kept
     flow = terms["flow_i"] + terms["flow_j"]
     held = base + jnp.where(gated, 0.0, cfg.flow_loss_weight * flow)
-    return held, total, flow
+    return held, total, flow, kept
 
 
 @tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"), extra_cpu_options=_LM_CPU)
-def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated,
+def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated, kept,
           max_dl=None, tile=None):
-    """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays."""
+    """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays;
+    ``kept`` (2,): the flow normalisers at ``params`` (from `_evaluate`; `_flow_stats` computes the same)."""
     pose_fixed, depth_fixed, focal_fixed = fixed
     st = decode(params, cfg.norm_pw_scale)
     fl = None
     if with_flow:
-        s = _flow_stats(params, data, cfg)
-        scale = data.area * cfg.flow_loss_weight / jnp.maximum(s[jnp.array([1, 3])], 1.0)
+        scale = data.area * cfg.flow_loss_weight / jnp.maximum(kept, 1.0)
         fl = FlowLin(scale=jnp.where(gated, 0.0, scale).astype(params.log_depth.dtype), pxl_thre=cfg.pxl_thre)
     dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, cfg.temporal_smoothing_weight,
                                        cfg.translation_weight, eps, pose_fixed, max_dl, tile, depth_fixed,
@@ -189,14 +194,14 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     eps = jnp.asarray(lm.eps, dt)
 
     def evaluate(p, gated):
-        h, o, fv = _evaluate(p, data, cfg, with_flow, gated)
-        return float(h), float(o), float(fv)
+        h, o, fv, kept = _evaluate(p, data, cfg, with_flow, gated)
+        return float(h), float(o), float(fv), kept
 
     gated = False
-    cur, off, fv = evaluate(params, gated)
+    cur, off, fv, kept = evaluate(params, gated)
     if with_flow and cfg.flow_loss_thre > 0 and fv > cfg.flow_loss_thre:
         gated = True
-        cur, off, _ = evaluate(params, gated)
+        cur, off, _, _ = evaluate(params, gated)
     init = cur
     lam, nu, rejects = lm.lam0, 2.0, 0
     hist = {k: [] for k in ("objective", "objective_official", "damping", "accepted", "rho", "step_cam",
@@ -204,22 +209,22 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     t0 = time.perf_counter()
     for it in range(max_iters):
         trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed_arrays, eps,
-                                       jnp.asarray(gated), lm.max_depth_step, lm.tile_pixels)
-        new, new_off, new_fv = evaluate(trial, gated)
+                                       jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels)
+        new, new_off, new_fv, new_kept = evaluate(trial, gated)
         pred = float(pred)
         rho = (cur - new) / pred if pred > 0 else -1.0
         ok = bool(np.isfinite(new) and new < cur and np.isfinite(rho))
         hist["damping"].append(lam)
         if ok:
             rel = (cur - new) / max(abs(cur), 1e-30)
-            params, cur, off = trial, new, new_off
+            params, cur, off, kept = trial, new, new_off, new_kept
             lam = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu, rejects = 2.0, 0
             if with_flow and cfg.flow_loss_thre > 0:
                 g_new = new_fv > cfg.flow_loss_thre
                 if g_new != gated:
                     gated = g_new
-                    cur, off, _ = evaluate(params, gated)
+                    cur, off, _, _ = evaluate(params, gated)
         else:
             lam, nu, rejects = lam * nu, nu * 2.0, rejects + 1
         for k, v in (("objective", cur), ("objective_official", off), ("accepted", ok), ("rho", rho),

@@ -1,21 +1,25 @@
-"""Reference path: the stock ``optimistix.LevenbergMarquardt`` on the full, unstructured problem.
+"""Reference path: IRLS with ``optimistix.least_squares`` (Gauss-Newton or Levenberg-Marquardt) as the inner solver.
 
-``optimistix.least_squares`` minimises 1/2 ||r(y)||^2, so every robust term is written as a square-root
-residual whose square is twice the term (bench objective, PIPELINE §5.4):
+The official objective (PIPELINE §5.4) is a sum of robust terms (un-squared norms, smooth-L1), not a least-squares
+problem. Written as square-root residuals it can be handed to optimistix directly, but sqrt(||r||) has unbounded
+curvature at a zero residual, and the stock LM stalls there (the earlier version of this module never reported
+success on the exact synthetic problems). So this path does what `lm.py` does, with optimistix in place of the
+structured linear algebra:
 
-* alignment  r = sqrt(2 c ||X - P pred||_s / A) per pixel and view, ||v||_s = sqrt(||v||^2 + eps^2)
-  (the smoothing, eps = ``LMConfig.eps``, keeps the Jacobian finite at a zero residual: it changes
-  the objective by at most c eps / A per pixel);
-* flow       r = sqrt(2 w_f SmoothL1(d) / n_kept) per kept element (kept set, counts and the gate held at
-  the start point, as in `lm.py`);
-* temporal   r = sqrt(2 w_t (||R_rel - I||_s + tw ||t_rel||_s)) per consecutive pair.
+* **outer loop (IRLS)**: at the current iterate every robust term is replaced by its quadratic majoriser, i.e.
+  fixed weights: alignment c / (A max(||r||, eps)) per pixel and view, temporal w_t / max(||r||, eps) per norm,
+  flow (w_f / n_kept) x Huber weight (1 on the quadratic branch, 1/|d| beyond) per kept element; the kept set,
+  the counts and the gate are held during the inner solve, as in `lm.py`;
+* **inner solve**: ``optimistix.least_squares`` on the weighted residuals ``weighted_residuals(y, args)`` (y =
+  the official parameter pytree, data and weights in ``args``) with ``optimistix.GaussNewton`` or
+  ``optimistix.LevenbergMarquardt`` for a few steps;
+* the outer loop stops when the official objective decreases by less than ``rtol`` (relative) or increases (the
+  previous iterate is kept). The majoriser touches the objective at the current iterate and lies above it
+  elsewhere, so any decrease of the weighted problem decreases the objective.
 
-y is the official parameter pytree itself (no charts needed: LM does not care about the quaternion
-scale). Trade-off vs `solve_lm`: optimistix knows nothing about the diagonal depth block; with the
-default ``lineax.QR`` it materialises the (residuals x (N H W + 7N + 8E + 1)) Jacobian, so this is only
-usable on small problems (tests, a few thousand pixels); ``linear_solver=lineax.NormalCG(...)`` is
-matrix-free but needs many CG iterations per step on this badly conditioned problem. The structured
-IRLS/Schur solver is the fast default.
+Trade-off vs `solve_lm`: optimistix knows nothing about the diagonal depth block; with the default dense linear
+solvers (``lineax.AutoLinearSolver(well_posed=False)`` for Gauss-Newton, ``lineax.QR`` for LM) it materialises the (residuals x (N H W + 7N + 8E + 1)) Jacobian, so this is usable on small problems only
+(tests, a few thousand pixels). The structured IRLS/Schur solver (`lm.py`) is the fast default.
 """
 
 from __future__ import annotations
@@ -23,23 +27,20 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.lm import _flow_stats
-from monst3r_jax.align.objective import AlignData, flow_enabled
+from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams, cam_to_world, intrinsics, pair_transforms, principal_point
 from monst3r_jax.geometry.camera import depth_to_points, transform_points
 from monst3r_jax.geometry.egoflow import ego_flow
 
 
-def _snorm(x, eps):
-    return jnp.sqrt(jnp.sum(x * x, -1) + eps * eps)
-
-
-def sqrt_residuals(params: AlignParams, args):
-    """Square-root residual pytree; 1/2 sum r^2 = objective (+ the eps smoothing)."""
-    data, cfg, eps, flow_scale = args
+def raw_residuals(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bool) -> dict:
+    """The objective's residual vectors before any norm: align_i / align_j (E, H, W, 3), temporal rr (N-1, 9)
+    and rt (N-1, 3), and with the flow the masked flow differences flow_i / flow_j (E, 2, H, W)."""
     n, h, w = params.log_depth.shape
     e = params.pw_poses.shape[0]
     c2w, K = cam_to_world(params), intrinsics(params)
@@ -48,49 +49,103 @@ def sqrt_residuals(params: AlignParams, args):
     world = transform_points(c2w, depth_to_points(depth, K[:, 0, 0], pp))
     P = pair_transforms(params, cfg.norm_pw_scale)
     ei, ej = data.ei[:e], data.ej[:e]
-    A = data.area
-    # sqrt(c) is a constant factor (c = ln conf may be 0: sqrt(c x) would have a NaN derivative there)
-    out = {
-        "align_i": jnp.sqrt(data.w_i[:e]) * jnp.sqrt(2 * _snorm(world[ei] - transform_points(P, data.pred_i[:e]),
-                                                                 eps) / A),
-        "align_j": jnp.sqrt(data.w_j[:e]) * jnp.sqrt(2 * _snorm(world[ej] - transform_points(P, data.pred_j[:e]),
-                                                                 eps) / A),
-    }
     R0, R1, t0, t1 = c2w[:-1, :3, :3], c2w[1:, :3, :3], c2w[:-1, :3, 3], c2w[1:, :3, 3]
-    rr = (jnp.swapaxes(R0, 1, 2) @ R1 - jnp.eye(3, dtype=R0.dtype)).reshape(-1, 9)
-    rt = jnp.einsum("nji,nj->ni", R0, t1 - t0)
-    out["temporal"] = jnp.sqrt(cfg.temporal_smoothing_weight) * jnp.sqrt(
-        2 * (_snorm(rr, eps) + cfg.translation_weight * _snorm(rt, eps)))
-    if flow_scale is not None:
-        for key, src, dst, fl, sc in (("flow_i", ei, ej, data.flow_ij[:e], flow_scale[0]),
-                                      ("flow_j", ej, ei, data.flow_ji[:e], flow_scale[1])):
+    out = {"align_i": world[ei] - transform_points(P, data.pred_i[:e]),
+           "align_j": world[ej] - transform_points(P, data.pred_j[:e]),
+           "rr": (jnp.swapaxes(R0, 1, 2) @ R1 - jnp.eye(3, dtype=R0.dtype)).reshape(-1, 9),
+           "rt": jnp.einsum("nji,nj->ni", R0, t1 - t0)}
+    if with_flow:
+        for key, src, dst, fl in (("flow_i", ei, ej, data.flow_ij[:e]), ("flow_j", ej, ei, data.flow_ji[:e])):
             m = data.static[src][:, None].astype(depth.dtype)
-            d = ego_flow(depth[src], K[src], K[dst], c2w[src], c2w[dst]) * m - fl * m
-            ad = jnp.abs(d)
-            # sqrt(2 SmoothL1): d itself on the quadratic branch (smooth through 0)
-            r = jnp.where(ad < 1.0, d, jnp.sign(d) * jnp.sqrt(2.0 * jnp.maximum(ad, 1.0) - 1.0))
-            loss = jnp.where(ad < 1.0, 0.5 * d * d, ad - 0.5)
-            keep = jax.lax.stop_gradient((m > 0) & (loss < cfg.pxl_thre))
-            out[key] = r * keep * jnp.sqrt(sc)
+            out[key] = ego_flow(depth[src], K[src], K[dst], c2w[src], c2w[dst]) * m - fl * m
     return out
 
 
-def solve_lm_optx(params: AlignParams, data: AlignData, cfg: AlignConfig, max_steps: int = 50,
-                  rtol: float = 1e-8, atol: float = 1e-10, eps: float = 1e-6, with_flow: bool | None = None,
-                  linear_solver: lx.AbstractLinearSolver | None = None, throw: bool = False):
-    """``optimistix.least_squares`` with ``LevenbergMarquardt`` on `sqrt_residuals`. Small problems only.
+def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, flow_scale, eps) -> dict:
+    """IRLS weights at ``params`` (module docstring): 1/2 sum w r^2 has the objective's value and gradient
+    there (up to a constant). ``flow_scale`` (2,) = w_f / n_kept per direction, or None without the flow."""
+    r = raw_residuals(params, data, cfg, flow_scale is not None)
+    e = params.pw_poses.shape[0]
 
-    Returns ``(params, solution)`` (the optimistix Solution: ``.result``, ``.stats['num_steps']``).
+    def inv_norm(v):
+        return 1.0 / jnp.maximum(jnp.sqrt(jnp.sum(v * v, -1)), eps)
+
+    wt = cfg.temporal_smoothing_weight
+    out = {"align_i": data.w_i[:e] * inv_norm(r["align_i"]) / data.area,
+           "align_j": data.w_j[:e] * inv_norm(r["align_j"]) / data.area,
+           "rr": wt * inv_norm(r["rr"]), "rt": wt * cfg.translation_weight * inv_norm(r["rt"])}
+    if flow_scale is not None:
+        for k, key in enumerate(("flow_i", "flow_j")):
+            d = r[key]
+            ad = jnp.abs(d)
+            loss = jnp.where(ad < 1.0, 0.5 * d * d, ad - 0.5)
+            src = data.ei[:e] if key == "flow_i" else data.ej[:e]
+            kept = data.static[src][:, None] & (loss < cfg.pxl_thre)
+            out[key] = flow_scale[k] * kept * jnp.where(ad < 1.0, 1.0, 1.0 / jnp.maximum(ad, 1.0))
+    return jax.tree.map(jax.lax.stop_gradient, out)
+
+
+def weighted_residuals(params: AlignParams, args):
+    """Residuals of the IRLS model, ``args = (data, cfg, weights)``: 1/2 sum r^2 = 1/2 sum w ||raw||^2."""
+    data, cfg, weights = args
+    r = raw_residuals(params, data, cfg, "flow_i" in weights)
+    out = {}
+    for k, v in r.items():
+        w = jnp.sqrt(weights[k])
+        out[k] = v * (w[..., None] if k in ("align_i", "align_j", "rr", "rt") else w)
+    return out
+
+
+_INNER = {"gauss_newton": optx.GaussNewton, "lm": optx.LevenbergMarquardt}
+
+
+def solve_lm_optx(params: AlignParams, data: AlignData, cfg: AlignConfig, solver: str = "gauss_newton",
+                  outer_iters: int = 20, inner_steps: int = 5, rtol: float = 1e-6, eps: float = 1e-6,
+                  with_flow: bool | None = None, linear_solver: lx.AbstractLinearSolver | None = None):
+    """IRLS (outer) x ``optimistix.least_squares`` (inner, ``solver`` 'gauss_newton' or 'lm'). Small problems only.
+
+    Returns ``(params, info)``: info['objective'] (official objective after every accepted outer iteration,
+    the start first), info['inner_steps'] and info['inner_results'] (optimistix steps and ``optimistix.RESULTS``
+    of each accepted outer iteration), info['with_flow'].
     """
+    if solver not in _INNER:
+        raise ValueError(f"solve_lm_optx: solver must be one of {sorted(_INNER)}, got {solver!r}")
     with_flow = flow_enabled(data, cfg) if with_flow is None else bool(with_flow)
-    flow_scale = None
-    if with_flow:
-        s = _flow_stats(params, data, cfg)
-        flow = s[0] / s[1] + s[2] / s[3]
-        gate = cfg.flow_loss_thre > 0 and float(flow) > cfg.flow_loss_thre
-        flow_scale = jnp.where(gate, 0.0, cfg.flow_loss_weight / jnp.maximum(s[jnp.array([1, 3])], 1.0))
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol,
-                                     linear_solver=lx.QR() if linear_solver is None else linear_solver)
-    sol = optx.least_squares(sqrt_residuals, solver, params, args=(data, cfg, eps, flow_scale),
-                             max_steps=max_steps, throw=throw)
-    return sol.value, sol
+    if with_flow and not flow_enabled(data, cfg):
+        raise ValueError("solve_lm_optx: with_flow=True but the data has no flows or flow_loss_weight is 0")
+    epoch = cfg.flow_start_iter if with_flow else 0
+    # the problem has null directions (rigid world motion, quaternion norms): Gauss-Newton needs a linear solver
+    # for rank-deficient systems (min-norm least squares); LM's damping makes QR well posed
+    if linear_solver is None:
+        linear_solver = lx.AutoLinearSolver(well_posed=False) if solver == "gauss_newton" else lx.QR()
+    ls = linear_solver
+    inner = _INNER[solver](rtol=1e-10, atol=1e-12, linear_solver=ls)
+
+    @jax.jit
+    def outer_step(p):
+        fs = None
+        if with_flow:
+            s = _flow_stats(p, data, cfg)
+            gate = (cfg.flow_loss_thre > 0) & (s[0] / s[1] + s[2] / s[3] > cfg.flow_loss_thre)
+            fs = jnp.where(gate, 0.0, cfg.flow_loss_weight / jnp.maximum(s[jnp.array([1, 3])], 1.0))
+        weights = irls_weights(p, data, cfg, fs, jnp.asarray(eps, p.log_depth.dtype))
+        sol = optx.least_squares(weighted_residuals, inner, p, args=(data, cfg, weights), max_steps=inner_steps,
+                                 throw=False)
+        return sol.value, sol.result, sol.stats["num_steps"], objective(sol.value, data, cfg, epoch=epoch)[0]
+
+    cur = float(objective(params, data, cfg, epoch=epoch)[0])
+    hist, steps, results = [cur], [], []
+    for _ in range(outer_iters):
+        trial, result, n_steps, new = outer_step(params)
+        new = float(new)
+        if not np.isfinite(new) or new >= cur:
+            break
+        params = trial
+        steps.append(int(n_steps))
+        results.append(result)
+        hist.append(new)
+        if (cur - new) <= rtol * abs(cur):
+            break
+        cur = new
+    return params, {"objective": np.asarray(hist), "inner_steps": np.asarray(steps), "inner_results": results,
+                    "with_flow": with_flow}

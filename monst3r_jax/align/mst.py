@@ -107,8 +107,26 @@ def _pnp(pts3d, focal, mask, method: str, key, niter_cv2: int):
             return focal, np.eye(4), False
         c2w, ok = cv2_pnp(pts3d.astype(np.float32), mask, focal, (w / 2.0, h / 2.0), iterations=niter_cv2)
         return focal, np.asarray(c2w, np.float64), ok
-    f, c2w, ok = fast_pnp(jnp.asarray(pts3d, jnp.float32), focal, jnp.asarray(mask), key=key)
+    key = jax.random.key(0) if key is None else key  # fast_pnp's default, made explicit for the jit
+    pts, msk = jnp.asarray(pts3d, jnp.float32), jnp.asarray(mask)
+    if focal is None:  # focal search over the official grid
+        f, c2w, ok = _jitted_fast_pnp(True)(pts, msk, key)
+    else:
+        f, c2w, ok = _jitted_fast_pnp(False)(pts, msk, key, jnp.float32(focal))
     return float(f), np.asarray(c2w, np.float64), bool(ok)
+
+
+@functools.cache
+def _jitted_fast_pnp(search_focal: bool):
+    """fast_pnp compiled once per process (and per image shape): op-by-op dispatch of the RANSAC cost more
+    than the solve. Same compiler options as pipeline._batched_pnp."""
+    from monst3r_jax.jit import compiler_options
+
+    if search_focal:
+        fn = lambda p, m, k: fast_pnp(p, None, m, key=k)  # noqa: E731
+    else:
+        fn = lambda p, m, k, f: fast_pnp(p, f, m, key=k)  # noqa: E731
+    return jax.jit(fn, compiler_options=compiler_options())
 
 
 def mst_init(pairs: PairsData, cfg: AlignConfig | None = None, parity: bool = True, pnp: str = "cv2",

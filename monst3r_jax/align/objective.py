@@ -152,11 +152,13 @@ def _terms(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bo
         gated = (flow > cfg.flow_loss_thre) if cfg.flow_loss_thre > 0 else jnp.bool_(False)
         flow_used = jnp.where(gated, 0.0, flow)  # gated: value 0 and no gradient, this iteration only
         total = total + cfg.flow_loss_weight * flow_used
+        kept_i, kept_j = sums[3], sums[5]
     else:
         flow_i = flow_j = nan
         flow_used = jnp.float32(0.0)
+        kept_i = kept_j = jnp.float32(0.0)
     terms = dict(align_i=align_i, align_j=align_j, temporal=temporal, flow_i=flow_i, flow_j=flow_j,
-                 flow_used=flow_used)
+                 flow_used=flow_used, flow_kept_i=kept_i, flow_kept_j=kept_j)
     return total, terms
 
 
@@ -169,7 +171,8 @@ def objective(params: AlignParams, data: AlignData, cfg: AlignConfig, epoch=0):
     """Total loss and its terms at iteration ``epoch`` (Python int or traced scalar).
 
     Returns ``(total, terms)``, terms = align_i, align_j, temporal (unweighted), flow_i, flow_j (NaN while
-    the flow term is inactive), flow_used (the flow value added with weight flow_loss_weight; 0 if gated).
+    the flow term is inactive), flow_used (the flow value added with weight flow_loss_weight; 0 if gated),
+    flow_kept_i, flow_kept_j (the flow normalisers: kept elements per direction; 0 while inactive).
     """
     if not flow_enabled(data, cfg):
         return _terms(params, data, cfg, False)

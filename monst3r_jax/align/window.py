@@ -18,15 +18,9 @@ Initialisation: the MST init runs once on the whole graph (as the official). Wha
   Procrustes of pred1 onto the window's current world points, so the window starts self-consistent.
 
 Pair-scale gauge. With frozen frames the world scale is fixed, so the pair scales' common factor is a
-physical unknown. Adam runs such windows with norm_pw_scale off (the exact objective). The LM solver
-(``lm_schur``) always projects the sigma step onto zero mean (it assumes the normalisation), so for LM the
-window's predictions are rescaled by c = geomean(initial pair scales) / 0.5 (normalised scales are then
-exactly the initial ones). The projection holds that one scalar (the geometric mean of the window's pair
-scales) during a solve, and a wrong initial value leaves the window stalled (objective ~1e-3 instead of
-~1e-7 on the synthetic test), so ``_scale_refine`` re-estimates it from the pairs that touch frozen frames
-and re-solves (``scale_refine_iters`` rounds). A cleaner fix belongs in ``lm_schur.lm_direction`` (no sigma
-projection and no held sigma_0 when norm_pw_scale is off and depths are frozen): these windows could then
-run un-normalised in one solve, like Adam.
+physical unknown: such windows run with norm_pw_scale off (the exact objective) for both solvers; the LM
+(``lm_schur.lm_direction``) then leaves the common log-scale free (it holds sigma_0 only while no depth is
+frozen). Windows without frozen frames keep the official normalisation (geometric mean 0.5).
 
 Continuation (``prev_output``): the last K = int(ws * ratio) frames of a previous output folder are frames
 0..K-1 of ``pairs`` (the official prepends them to the new clip); their pose, depth and focal (mean of fx,
@@ -170,61 +164,11 @@ class _State:
     focals: np.ndarray  # (1,)
 
 
-def _effective_scales(params, cfg):
-    sig = np.asarray(params.pw_poses[:, 7], np.float64)
-    return np.exp(sig + (np.log(BASE_SCALE) - sig.mean())) if cfg.norm_pw_scale else np.exp(sig)
-
-
-def _scale_refine(params, data, sub, n_frozen, solve, cfg, iters: int, tol: float = 1e-6):
-    """Refine log c (the window's prediction scale) when frozen frames fix the world scale (LM only).
-
-    Every pair touching a frozen frame has its scale fixed by the frozen geometry alone: Procrustes of pred1
-    onto frame i's world points when i is frozen, else of pred2 onto frame j's (the same pair similarity maps
-    both views). The step is the mean log ratio of those scales to the current effective (normalised) ones;
-    the effective scales are pinned to geometric mean 0.5, so the predictions are multiplied by exp(step),
-    then LM runs again from the current solution. The measured ratio shrinks by a roughly constant factor per
-    round (about 1/5 on the synthetic tests), so from the second round the step extrapolates that series.
-    Returns (params, data, total log c change, rows (measured, applied step))."""
-    e = sub.n_edges
-    fi, fj = sub.edges[:, 0] < n_frozen, sub.edges[:, 1] < n_frozen
-    use_i, use_j = np.flatnonzero(fi), np.flatnonzero(~fi & fj)
-    u_tot, steps = 0.0, []
-    if use_i.size + use_j.size == 0:
-        return params, data, u_tot, steps
-    swapped = dataclasses.replace(sub, edges=sub.edges[:, ::-1].copy(), conf1=sub.conf2)
-    for _ in range(iters):
-        c2w, d, f = _decode(params.poses, params.log_depth, params.focals)
-        world = _world_points(c2w, d, f)
-        eff = np.log(_effective_scales(params, cfg))
-        logs = []
-        if use_i.size:
-            ps, _, _ = _pair_fit(dataclasses.replace(sub, pts1=np.asarray(data.pred_i[:e])), world)
-            logs.append(np.log(ps[use_i]) - eff[use_i])
-        if use_j.size:
-            ps, _, _ = _pair_fit(dataclasses.replace(swapped, pts1=np.asarray(data.pred_j[:e])), world)
-            logs.append(np.log(ps[use_j]) - eff[use_j])
-        du = float(np.mean(np.concatenate(logs)))
-        raw = du
-        if steps and steps[-1][0] != 0:  # the residual shrinks geometrically: jump to the limit of the series
-            r = du / steps[-1][0]
-            if 0.0 < r < 0.9:
-                du = du / (1.0 - r)
-        du = float(np.clip(du, -0.2, 0.2))
-        steps.append((raw, du))
-        if not np.isfinite(du) or abs(raw) < tol:
-            break
-        sc = jnp.float32(np.exp(du))
-        data = data._replace(pred_i=data.pred_i * sc, pred_j=data.pred_j * sc)
-        params, _ = solve(params, data)
-        u_tot += du
-    return params, data, u_tot, steps
-
-
 def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, window_size: int | None = None,
                           overlap_ratio: float | None = None, solver: str | None = None, parity: bool = False,
                           dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,
                           progress: bool = True, clean: bool = True, update_masks: bool = True,
-                          prev_output=None, scale_refine_iters: int = 4, keep_windows: bool = False,
+                          prev_output=None, keep_windows: bool = False,
                           init_params: AlignParams | None = None, lm_config=None):
     """Window-wise alignment (module docstring) -> ``api.AlignResult`` over all frames.
 
@@ -232,12 +176,10 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
       window_size, overlap_ratio: default ``config.window_size`` / ``config.window_overlap_ratio``.
       prev_output: a previous output folder (``outputs.read_output_folder``); its last int(ws * ratio) frames
         are frames 0..K-1 of ``pairs`` (the images must match) and are preset + frozen.
-      scale_refine_iters: LM windows with frozen frames: fixed-point steps on the prediction scale
-        (``_scale_refine``), each followed by an LM solve; stops early when the measured step is below 1e-6.
       keep_windows: store every window's solved parameters in ``history['window_params']``.
       init_params: whole-graph initial parameters instead of the MST init (tests, warm starts).
       lm_config: ``lm.LMConfig`` for every window (default ``LMConfig()``).
-    history: 'windows' (list of (start, opt_start, end)), 'solver' (per-window solver info), 'scale' (log c).
+    history: 'windows' (list of (start, opt_start, end)), 'solver' (per-window solver info).
     """
     from monst3r_jax.align.api import AlignResult, _global_mask_update, prepare_flow_and_masks
 
@@ -301,7 +243,7 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
     sig_shift = float(np.log(BASE_SCALE) - np.mean(np.asarray(p0.pw_poses[:, 7], np.float64)))
     im_conf = image_confidence(pairs)
     focal_frozen = prev is not None
-    hist: dict = {"windows": [tuple(wi) for wi in plan], "solver": [], "scale": []}
+    hist: dict = {"windows": [tuple(wi) for wi in plan], "solver": []}
     if keep_windows:
         hist["window_params"] = []
 
@@ -317,7 +259,6 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
             pw = np.array(p0.pw_poses)[eids]
             pw[:, 7] += sig_shift
             wcfg = cfg.replace(norm_pw_scale=False)
-            c = 1.0
         else:
             if has_frozen:  # move the free frames' MST values onto the solved frozen frames (Sim(3))
                 fz = slice(s0, o)
@@ -335,23 +276,16 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
                 logd[o - s0:] = np.log(sc * df).astype(np.float32)
             c2w_w, d_w, f_w = _decode(poses, logd, focals)
             ps, pR, pT = _pair_fit(sub, _world_points(c2w_w, d_w, f_w))
-            g = float(np.exp(np.mean(np.log(ps))))
             if has_frozen:
-                # frozen frames fix the scale: adam runs un-normalised; LM rescales the predictions (docstring)
-                if solver == "adam":
-                    wcfg, c = cfg.replace(norm_pw_scale=False), 1.0
-                else:
-                    wcfg, c = cfg.replace(norm_pw_scale=True), g / BASE_SCALE
+                # frozen frames fix the scale: both solvers run the exact, un-normalised objective (docstring)
+                wcfg = cfg.replace(norm_pw_scale=False)
             else:  # free gauge: bring the window to geometric mean 0.5 like the MST init does
-                kk = BASE_SCALE / g
+                kk = BASE_SCALE / float(np.exp(np.mean(np.log(ps))))
                 cw = c2w_w.copy()
                 cw[:, :3, 3] *= kk
                 poses, logd = np.asarray(encode_rigid(cw)), (logd + np.float32(np.log(kk))).astype(np.float32)
                 ps, pT = ps * kk, pT * kk
-                wcfg, c = cfg, 1.0
-            if c != 1.0:
-                sub = dataclasses.replace(sub, pts1=(sub.pts1 * np.float32(c)), pts2=(sub.pts2 * np.float32(c)))
-                ps = ps / c
+                wcfg = cfg
             pw = _encode_pw(pR, pT, ps)
         params = AlignParams(pw_poses=jnp.asarray(pw, jnp.float32), log_depth=jnp.asarray(logd),
                              poses=jnp.asarray(poses), focals=jnp.asarray(focals))
@@ -371,13 +305,8 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
                             frozen_frames=frozen if has_frozen else None, freeze_focal=freeze_f)
 
         params, info = solve(params, data)
-        u = 0.0
-        if solver == "lm" and has_frozen and not parity and scale_refine_iters > 0:
-            params, data, u, steps = _scale_refine(params, data, sub, o - s0, solve, wcfg, scale_refine_iters)
-            info = dict(info, scale_steps=np.asarray(steps))
         jax.block_until_ready(params)
         hist["solver"].append(info)
-        hist["scale"].append(float(np.log(c) + u))
         if keep_windows:
             hist["window_params"].append(params)
         st.poses[o:e] = np.asarray(params.poses)[o - s0:]

@@ -8,7 +8,12 @@
   reconstructed with ``monst3r_jax.pipeline.reconstruct`` (needs --weights; the model is loaded once) on the
   benchmark's frames, loaded as the official eval does (512, cropped unless the benchmark uses --no_crop),
   with the eval-script settings (flow threshold 20, KITTI's flow/translation weights, DAVIS' graph).
-  Pose metrics also go to DIR/<seq>_eval_metric.txt in the official format.
+  Pose metrics also go to DIR/<seq>_eval_metric.txt in the official format, and the pose benchmarks and
+  DAVIS end with the official run summary DIR/_error_log.txt (per-sequence lines + the average line).
+* ``--benchmark nyu_depth``: ROOT is data/nyu-v2 (val/nyu_images/*.png, val/nyu_depths/*.npy). Each image
+  is its own item: ``monst3r_jax.pipeline.single_frame_depth`` (the image paired with itself, view-1 z, no
+  alignment; official eval_depth at 512 with --no_crop) writes DIR/<name>/frame_0000.npy, evaluated with
+  per-image median scaling, no depth cap, the prediction resized to the GT size (INTER_CUBIC).
 * ``--benchmark synthetic``: ROOT is the shared bench's scenes folder (e.g. ../shared/bench/scenes). Each
   scene is exported to a saved-pairs file with the bench's tools/export_pairs.py (without --flow, so the
   alignment computes its own DIS flow, as the official run did; cached in DIR/_pairs/), aligned with
@@ -26,6 +31,10 @@ from pathlib import Path
 # does not import numpy/scipy; a test checks they agree)
 BENCHMARK_NAMES = ("bonn_depth", "bonn_pose", "davis", "kitti_depth", "nyu_depth", "scannet_pose", "sintel_depth",
                    "sintel_pose", "tum_pose", "synthetic")
+# benchmark -> the official --eval_dataset name in DIR/_error_log.txt (the eval_pose runs; the depth benchmarks
+# are evaluated here without poses and NYU is an eval_depth run, so they write no such file)
+ERROR_LOG_DATASET = {"sintel_pose": "sintel", "tum_pose": "tum", "scannet_pose": "scannet", "bonn_pose": "bonn",
+                     "davis": "davis", "synthetic": "synthetic"}
 EVAL_FLOW_LOSS_THRE = 20.0  # the eval scripts' value (the demo uses 25), PIPELINE §5.1
 
 
@@ -71,8 +80,8 @@ class _NetworkReconstructor:
         from monst3r_jax.cli import UserError
 
         if self.args.benchmark == "nyu_depth":
-            # the official NYU protocol (depth = mean of pred1 over the duplicated pair) is not wired to the pipeline
-            raise UserError(f"nyu_depth: reconstruction is not supported yet; put frame_0000.npy into {seq_out}")
+            self._single_frame(seq_out, images, run)
+            return
         try:
             from monst3r_jax.pipeline import PipelineConfig, reconstruct
         except ImportError as e:
@@ -95,6 +104,27 @@ class _NetworkReconstructor:
                              lm_iters=a.lm_iters, progress=False)
         rec = reconstruct(frames, model, params, cfg)
         write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
+
+    def _single_frame(self, seq_out: Path, images: list, run: dict) -> None:
+        """NYU-v2 (official eval_depth): each image on its own, no alignment -> seq_out/frame_0000.npy
+        at network resolution (the metrics resize it to the GT size with INTER_CUBIC)."""
+        import os
+
+        import numpy as np
+
+        from monst3r_jax.eval.runner import load_eval_frames
+        from monst3r_jax.pipeline import single_frame_depth
+
+        if len(images) != 1:
+            raise ValueError(f"single-frame depth expects one image per item, got {len(images)}")
+        model, params = self.model()
+        # load_eval_frames duplicates a lone image (the official pair); the depth needs only the first
+        frames = load_eval_frames(images, size=self.args.size, crop=not run.get("no_crop", False))
+        depth = single_frame_depth(frames.images[:1], model, params, batch_size=1)[0]
+        seq_out.mkdir(parents=True, exist_ok=True)
+        tmp = seq_out / f".frame_0000.{os.getpid()}.tmp.npy"  # atomic: a half-written file is never "done"
+        np.save(tmp, depth)
+        os.replace(tmp, seq_out / "frame_0000.npy")
 
 
 def _settings(args, **extra) -> dict:
@@ -183,7 +213,8 @@ def run(args) -> int:
         items = _synthetic_items(args, out)
     else:
         items = _benchmark_items(args, out, _NetworkReconstructor(args))
-    results = evaluate_sequences(items, out, overwrite=args.overwrite)
+    results = evaluate_sequences(items, out, overwrite=args.overwrite,
+                                 error_log_dataset=ERROR_LOG_DATASET.get(args.benchmark))
     if not results:
         print("no sequences evaluated")
         return 1

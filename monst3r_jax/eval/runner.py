@@ -3,7 +3,8 @@ one sequence at a time, resumably (a sequence whose ``metrics.json`` exists is n
 
 Output folder layout per sequence (PIPELINE §6): ``pred_traj.txt`` (t x y z qw qx qy qz, cam-to-world),
 ``frame_XXXX.npy`` (H,W) float32 z-depth. Metrics go to ``<seq_out>/metrics.json``; pose metrics also to
-``<output>/<seq>_eval_metric.txt`` in the official format (parsed by the official ``process_directory``).
+``<output>/<seq>_eval_metric.txt`` in the official format (parsed by the official ``process_directory``),
+and a run can end with the official summary ``<output>/_error_log.txt`` (`write_error_log`).
 """
 
 from __future__ import annotations
@@ -173,11 +174,14 @@ class EvalItem:
     settings: dict = field(default_factory=dict)
 
 
-def evaluate_sequences(items, output, overwrite: bool = False, log=print) -> dict[str, dict]:
+def evaluate_sequences(items, output, overwrite: bool = False, log=print,
+                       error_log_dataset: str | None = None) -> dict[str, dict]:
     """Resumable per-sequence loop over `EvalItem`s -> {name: metrics}.
 
     A sequence whose metrics.json exists (with the same settings) is skipped; one whose predictions are
     missing is reconstructed. Pose metrics also go to ``output/{seq}_eval_metric.txt`` (the official file).
+    error_log_dataset: the official ``--eval_dataset`` name; when given, ``output/_error_log.txt`` (the
+    official pose summary, see `format_error_log`) is written after the loop over every item of this run.
     """
     output = Path(output)
     results = {}
@@ -186,6 +190,10 @@ def evaluate_sequences(items, output, overwrite: bool = False, log=print) -> dic
         cached = None if overwrite else read_metrics(seq_out)
         if cached is not None and cached.get("settings", {}) == _jsonable(it.settings):
             log(f"[{it.name}] metrics exist, skipping ({seq_out / METRICS_FILE})")
+            metric_txt = output / f"{it.name}{EVAL_METRIC_SUFFIX}"
+            if it.gt_c2w is not None and not metric_txt.is_file() and (seq_out / "pred_traj.txt").is_file():
+                # finished before this file existed (or it was removed): the summary averages these files
+                write_eval_metric_txt(metric_txt, it.name, load_pred_traj(seq_out), it.gt_c2w)
             results[it.name] = cached
             continue
         stale = cached is not None  # finished with other settings: the predictions are stale too
@@ -206,6 +214,8 @@ def evaluate_sequences(items, output, overwrite: bool = False, log=print) -> dic
         write_metrics(seq_out, m)
         results[it.name] = m
         log(f"[{it.name}] " + _summary(m))
+    if error_log_dataset is not None and results:
+        write_error_log(output, error_log_dataset, results)
     return results
 
 
@@ -281,6 +291,69 @@ def read_eval_metric_txt(path) -> dict:
     missing = [k for k, _ in EVAL_METRIC_BLOCKS if k not in out or "rmse" not in out[k]]
     if missing:
         raise ValueError(f"{path}: no rmse found for {missing}")
+    return out
+
+
+# ----------------------------------------------------------------------------- official run summary
+# ``_error_log.txt`` as the official eval_pose leaves it in the run folder (pose_eval.py): per sequence
+# "{dataset}-{seq:<16} | ATE: a, RPE trans: t, RPE rot: r" and then a, t, r on one line each (5 decimals;
+# 0 for a sequence without GT), and at the end one "Average ATE: ..., Average RPE trans: ..., Average RPE
+# rot: ..." line: the unweighted mean of the rmse values parsed back from the ``*_eval_metric.txt`` files
+# (vo_eval.process_directory + calculate_averages, so the 6-decimal printed values; 0 when there are none).
+# Differences, both for resumability: the official file is appended to on every run and averages every
+# ``*_metric.txt`` under the folder; ours is rewritten with the sequences of this run (cached ones included).
+ERROR_LOG = "_error_log.txt"
+_LOG_LINE = re.compile(r"^(?P<dataset>.*?)-(?P<seq>.+?)\s* \| ATE: (?P<ate>\S+), RPE trans: (?P<rpe_trans>\S+), "
+                       r"RPE rot: (?P<rpe_rot>\S+)$")
+_AVG_LINE = re.compile(r"^Average ATE: (\S+), Average RPE trans: (\S+), Average RPE rot: (\S+)$")
+POSE_KEYS = ("ate", "rpe_trans", "rpe_rot")
+
+
+def format_error_log(dataset: str, per_seq: list[tuple[str, dict | None]], average: dict) -> str:
+    """per_seq: [(seq, {'ate','rpe_trans','rpe_rot'} or None for no GT)] in run order; average: same keys."""
+    text = ""
+    for seq, p in per_seq:
+        a, t, r = (0.0, 0.0, 0.0) if p is None else (p[k] for k in POSE_KEYS)
+        text += f"{dataset}-{seq: <16} | ATE: {a:.5f}, RPE trans: {t:.5f}, RPE rot: {r:.5f}\n"
+        text += f"{a:.5f}\n{t:.5f}\n{r:.5f}\n"
+    a, t, r = (average[k] for k in POSE_KEYS)
+    return text + f"Average ATE: {a:.5f}, Average RPE trans: {t:.5f}, Average RPE rot: {r:.5f}\n"
+
+
+def error_log_average(metric_files) -> dict[str, float]:
+    """Unweighted mean of the rmse values in ``*_eval_metric.txt`` files (0 for each key when none)."""
+    parsed = [read_eval_metric_txt(f) for f in metric_files]
+    if not parsed:
+        return {k: 0.0 for k in POSE_KEYS}
+    return {k: float(sum(p[k]["rmse"] for p in parsed) / len(parsed)) for k in POSE_KEYS}
+
+
+def write_error_log(output, dataset: str, results: dict[str, dict]) -> Path:
+    """``output/_error_log.txt`` of the sequences in `results` ({seq: metrics}, in run order)."""
+    output = Path(output)
+    per_seq = [(seq, m.get("pose")) for seq, m in results.items()]
+    files = [output / f"{seq}{EVAL_METRIC_SUFFIX}" for seq, p in per_seq if p is not None]
+    path = output / ERROR_LOG
+    atomic_write_text(path, format_error_log(dataset, per_seq, error_log_average(f for f in files if f.is_file())))
+    return path
+
+
+def read_error_log(path) -> dict:
+    """Parse ``_error_log.txt`` -> {'dataset': str, 'sequences': {seq: {ate, rpe_trans, rpe_rot}},
+    'average': {ate, rpe_trans, rpe_rot}} (the last average line when the file holds several runs)."""
+    path = Path(path)
+    out: dict = {"dataset": None, "sequences": {}, "average": None}
+    for line in path.read_text().splitlines():
+        m = _LOG_LINE.match(line)
+        if m:
+            out["dataset"] = m["dataset"]
+            out["sequences"][m["seq"]] = {k: float(m[k]) for k in POSE_KEYS}
+            continue
+        m = _AVG_LINE.match(line)
+        if m:
+            out["average"] = dict(zip(POSE_KEYS, map(float, m.groups()), strict=True))
+    if out["average"] is None:
+        raise ValueError(f"{path}: no 'Average ATE: ...' line (not an error log)")
     return out
 
 

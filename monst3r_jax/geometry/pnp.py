@@ -15,8 +15,9 @@ Algorithm (fixed shapes throughout):
    cost independent of the image size.
 4. The best hypothesis is refined ``refine_rounds`` times on its inliers within the sample: damped
    Gauss-Newton / Levenberg-Marquardt on the pixel reprojection error (analytic fixed-step solver by
-   default, or ``optimistix.least_squares``), re-scoring after each round; a round is kept only if it
-   does not lose inliers. The final inlier set and count are computed on all points.
+   default, or ``optimistix.least_squares``; or the object-space error of SQPnP), re-scoring after each
+   round; a round is kept unless it lost more than half of the inliers (a diverged fit). The final
+   inlier set and count are computed on all points.
 
 Mapping to OpenCV: one cv2 RANSAC iteration = one minimal-model hypothesis (as we read OpenCV's
 solvepnp.cpp: EPnP on 5 points for the SQPNP flag), followed by an SQPnP refit on all final inliers;
@@ -111,6 +112,8 @@ def pnp_ransac(
     refine_rounds: int = 2,
     refine_steps: int = 3,
     refine_solver: str = "gn",
+    refine_cost: str = "pixel",
+    refine_min_keep: float = 0.5,
     min_inliers: int = MIN_PNP_POINTS,
 ) -> PnPResult:
     """Robust pose of a pinhole camera from 3D-2D correspondences (one problem; use jax.vmap for batches).
@@ -129,6 +132,11 @@ def pnp_ransac(
       refine_rounds / refine_steps: LM rounds (each followed by re-scoring) and (max) LM steps per round.
       refine_solver: "gn" (fixed-step analytic LM, default, fast) or "optimistix"
         (``optimistix.least_squares`` Gauss-Newton on the same residual; slower on CPU).
+      refine_cost: "pixel" (reprojection error, default) or "object" (SQPnP's object-space error, what cv2
+        refits on its inliers; "gn" solver only). Same accuracy on the bench pairs (benchmarks/pnp.py).
+      refine_min_keep: a refinement round is kept when it keeps at least this fraction of the inliers
+        (static float). 1.0 = never lose an inlier (the former rule: it rejected good refits that dropped
+        a few near-threshold points); the default 0.5 only rejects diverged fits.
       min_inliers: success requires at least this many inliers (and >= 4 valid points).
     Returns:
       :class:`PnPResult` (w2c and c2w, identity when success is False; never NaN).
@@ -141,6 +149,8 @@ def pnp_ransac(
     _check_inputs(points, pixels, mask)
     if refine_solver not in ("gn", "optimistix"):
         raise ValueError(f"pnp_ransac: refine_solver must be 'gn' or 'optimistix', got {refine_solver!r}")
+    if refine_cost not in ("pixel", "object") or (refine_cost == "object" and refine_solver != "gn"):
+        raise ValueError(f"pnp_ransac: refine_cost must be 'pixel' or 'object' (gn solver), got {refine_cost!r}")
     P = points.shape[0]
     focal = jnp.asarray(focal, dtype)
     pp = jnp.broadcast_to(jnp.asarray(pp, dtype), (2,))
@@ -208,12 +218,16 @@ def pnp_ransac(
         cnt = jnp.sum(w, dtype=jnp.int32)
         for _ in range(refine_rounds):
             if refine_solver == "gn":
-                R2, t2, ok2 = refine_pose_gn(R, t, xs, ms, w.astype(dtype), fs, steps=refine_steps)
+                R2, t2, ok2 = refine_pose_gn(R, t, xs, ms, w.astype(dtype), fs, steps=refine_steps,
+                                             cost=refine_cost)
             else:
                 R2, t2, ok2 = refine_pose(R, t, xs, ms, w.astype(dtype), fs, max_steps=2 * refine_steps)
             w2 = inlier_mask(R2, t2, xs, ms, vs, thr)
             cnt2 = jnp.sum(w2, dtype=jnp.int32)
-            take = ok2 & (cnt >= 6) & (cnt2 >= cnt)  # never lose inliers
+            # keep the refit unless it diverged (cv2 keeps its inlier refit unconditionally). Requiring
+            # cnt2 >= cnt (refine_min_keep=1, the former rule) rejected refits that only dropped a few
+            # near-threshold points, leaving the raw P3P pose: +1-2% rotation error vs cv2 on the bench
+            take = ok2 & (cnt >= 6) & (cnt2 >= refine_min_keep * cnt)
             R, t = jnp.where(take, R2, R), jnp.where(take, t2, t)
             w, cnt = jnp.where(take, w2, w), jnp.where(take, cnt2, cnt)
 

@@ -1,6 +1,7 @@
 """Pose refinement on inliers and reprojection scoring for PnP.
 
-Two refiners share one residual definition (pixel reprojection error, y = (rotvec update, translation)):
+Two refiners share one residual definition (pixel reprojection error, y = (rotvec update, translation));
+:func:`refine_pose_gn` can minimise SQPnP's object-space error instead (``cost='object'``):
 * :func:`refine_pose_gn` (default): a fixed number of damped Gauss-Newton (Levenberg-Marquardt) steps
   with the analytic 2x6 Jacobian per point and 6x6 normal equations. Fixed trip count, no while loop:
   cheap under vmap (measured ~0.25 ms per step for 4k points on a loaded 2-core CPU).
@@ -128,31 +129,75 @@ def _normal_equations(R, t, x, m, w, f):
     return Hm, g
 
 
-def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3):
-    """Fixed-step Levenberg-Marquardt on :func:`_residuals` with the analytic Jacobian.
+def _object_residuals(R, t, x, m):
+    """Object-space residuals (3, K): the component of c = R x + t orthogonal to the line of sight
+    v = (m, 1), r = (I - v v^T / |v|^2) c (SQPnP's error; cv2's final refit minimises it)."""
+    c = _transform(R, t, x)
+    v = (m[0], m[1], jnp.ones_like(m[0]))
+    nv2 = m[0] * m[0] + m[1] * m[1] + 1.0
+    s = (v[0] * c[0] + v[1] * c[1] + c[2]) / nv2
+    return jnp.stack([c[k] - v[k] * s for k in range(3)])
 
-    Same arguments and return as :func:`refine_pose`. Each step linearises at the current pose (see
-    :func:`_normal_equations`), solves (H + lambda diag(H)) delta = -g and keeps the step only if the
-    cost decreases (lambda / 3 on success, x 4 on failure).
+
+def _cost_object(R, t, x, m, w):
+    r = _object_residuals(R, t, x, m)
+    return jnp.sum(w * jnp.sum(r * r, 0))
+
+
+def _normal_equations_object(R, t, x, m, w):
+    """Gauss-Newton H (6, 6) and g (6,) of the object-space residuals (rotation update on the left).
+
+    With q = R x, Q = I - v v^T / |v|^2 (symmetric, idempotent) and A = d c / d(omega, t) = [-[q]_x | I]
+    (3 x 6), the Jacobian of r = Q c is Q A: row k is A_k - v_k (v . A) / |v|^2.
     """
+    q0, q1, q2 = _transform(R, jnp.zeros_like(t), x)
+    o, one = jnp.zeros_like(q0), jnp.ones_like(q0)
+    A = (jnp.stack([o, q2, -q1, one, o, o]), jnp.stack([-q2, o, q0, o, one, o]),
+         jnp.stack([q1, -q0, o, o, o, one]))  # rows of -[q]_x | I, each (6, K)
+    v = (m[0], m[1], one)
+    nv2 = m[0] * m[0] + m[1] * m[1] + 1.0
+    sA = (v[0] * A[0] + v[1] * A[1] + A[2]) / nv2
+    J = jnp.concatenate([A[k] - v[k] * sA for k in range(3)], 1)  # (6, 3K)
+    r = _object_residuals(R, t, x, m).reshape(-1)
+    Jw = J * jnp.concatenate([w, w, w])
+    return jnp.matmul(Jw, J.T, precision=_HI), jnp.matmul(Jw, r, precision=_HI)
+
+
+def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, cost: str = "pixel"):
+    """Fixed-step Levenberg-Marquardt with the analytic Jacobian.
+
+    Same arguments and return as :func:`refine_pose`. ``cost``: "pixel" minimises :func:`_residuals`
+    (pixel reprojection error), "object" the object-space error of :func:`_object_residuals` (SQPnP's,
+    i.e. what cv2 refits on the final inliers; it weights a point's angular error by its squared depth).
+    Each step linearises at the current pose, solves (H + lambda diag(H)) delta = -g and keeps the step
+    only if the cost decreases (lambda / 3 on success, x 4 on failure).
+    """
+    if cost not in ("pixel", "object"):
+        raise ValueError(f"refine_pose_gn: cost must be 'pixel' or 'object', got {cost!r}")
     dtype = t0.dtype
+    if cost == "pixel":
+        normal = lambda R, t: _normal_equations(R, t, x, m, w, f)  # noqa: E731
+        cost_fn = lambda R, t: _cost(R, t, x, m, w, f)  # noqa: E731
+    else:
+        normal = lambda R, t: _normal_equations_object(R, t, x, m, w)  # noqa: E731
+        cost_fn = lambda R, t: _cost_object(R, t, x, m, w)  # noqa: E731
 
     def body(_, carry):
-        R, t, lam, cost = carry
-        Hm, g = _normal_equations(R, t, x, m, w, f)
+        R, t, lam, cst = carry
+        Hm, g = normal(R, t)
         A = Hm + lam * jnp.diag(jnp.diag(Hm)) + 1e-9 * jnp.trace(Hm) * jnp.eye(6, dtype=dtype)
         delta = -jnp.linalg.solve(A, g)
         ok = jnp.all(jnp.isfinite(delta))
         delta = jnp.where(ok, delta, 0.0)
         R2 = jnp.matmul(rotvec_to_rotmat(delta[:3]), R, precision=_HI)
         t2 = t + delta[3:]
-        cost2 = _cost(R2, t2, x, m, w, f)
-        better = ok & (cost2 < cost)
+        cost2 = cost_fn(R2, t2)
+        better = ok & (cost2 < cst)
         R, t = jnp.where(better, R2, R), jnp.where(better, t2, t)
         lam = jnp.where(better, lam / 3.0, lam * 4.0)
-        return R, t, lam, jnp.where(better, cost2, cost)
+        return R, t, lam, jnp.where(better, cost2, cst)
 
-    init = (R0, t0, jnp.asarray(damping, dtype), _cost(R0, t0, x, m, w, f))
+    init = (R0, t0, jnp.asarray(damping, dtype), cost_fn(R0, t0))
     R, t, _, _ = jax.lax.fori_loop(0, steps, body, init)
     ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     return jnp.where(ok, R, R0), jnp.where(ok, t, t0), ok

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 import pytest
 from lm_synth import perturb, problem
 
@@ -82,19 +81,26 @@ def test_lm_frozen_frames_stay_put_and_fix_the_gauge():
         solve_lm(p0, data, CFG, frozen_frames=[7])
 
 
-@pytest.mark.xfail(strict=False, reason="lm_optx (stock optimistix LM on sqrt residuals) does not yet report "
-                   "success on this problem; under investigation")
-def test_optimistix_reference_path_reaches_the_same_minimum():
+@pytest.mark.parametrize("solver", ["gauss_newton", "lm"])
+def test_optimistix_irls_path_reaches_the_same_minimum(solver):
+    """IRLS with optimistix GaussNewton / LevenbergMarquardt as the inner solver: the official objective
+    decreases at every outer iteration, the exact problem's minimum (~0) is reached, and the depths agree
+    with the structured solver's (both at the float32 floor, so 2e-3 relative)."""
     pairs, exact, _ = problem(frames=(0, 3, 6), stride=24)
     data = make_align_data(pairs, CFG)
     p0 = perturb(exact, seed=2, rot_deg=1.0, trans=0.02, depth=0.02, focal=0.02, pair=0.01)
     start = float(objective(p0, data, CFG, epoch=CFG.flow_start_iter)[0])
-    p, sol = solve_lm_optx(p0, data, CFG, max_steps=40)
+    p, info = solve_lm_optx(p0, data, CFG, solver=solver, outer_iters=15)
     final = float(objective(p, data, CFG, epoch=CFG.flow_start_iter)[0])
     pl, _ = solve_lm(p0, data, CFG, LMConfig(max_iters=10))
     final_lm = float(objective(pl, data, CFG, epoch=CFG.flow_start_iter)[0])
-    assert sol.result == optx.RESULTS.successful or final < 1e-3 * start, sol.result
+    obj = info["objective"]
+    assert info["with_flow"] and obj[0] == pytest.approx(start, rel=1e-6)
+    assert np.all(np.diff(obj) < 0), obj  # IRLS majoriser: every kept outer iteration lowers the objective
+    # jit vs eager round-off at the float32 floor (the exact solution evaluates to ~2e-7): atol
+    assert np.isclose(final, obj[-1], rtol=1e-5, atol=1e-7), (final, obj[-1])
     assert final < 1e-3 * start, (final, start)
     assert final_lm < 1e-3 * start, (final_lm, start)
     np.testing.assert_allclose(np.asarray(depths(p)), np.asarray(depths(pl)), rtol=2e-3)
-    assert jnp.isfinite(final)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        solve_lm_optx(p0, data, CFG, solver="bfgs")

@@ -94,18 +94,6 @@ def test_windowed_lm_reaches_the_exact_solution_with_frozen_overlap(synth):
     # the stitched output of the frozen frames is window 0's solution
     np.testing.assert_array_equal(res.c2w[2:4], np.asarray(cam_to_world(w0), np.float64)[2:4])
     assert res.losses["total"] < 1e-5, res.losses  # whole-graph objective (exact solution: ~4e-7)
-    steps = res.history["solver"][1]["scale_steps"]
-    assert abs(steps[0, 0]) > 1e-4 and abs(steps[-1, 0]) < 1e-5, steps  # the scale round was needed and converged
-
-
-def test_without_scale_rounds_a_frozen_window_stalls(synth):
-    """The LM keeps the window's geometric-mean pair scale at its start value (lm_schur's sigma projection):
-    without _scale_refine the second window cannot reach the exact solution (why the rounds exist)."""
-    pairs, exact, gt = synth
-    p0 = perturb(exact, seed=1, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
-    bad = global_align_windowed(pairs, CFG, 4, 0.5, solver="lm", init_params=p0, lm_config=LM, clean=False,
-                                progress=False, scale_refine_iters=0)
-    assert _gauge_errors(bad.c2w, bad.depths, gt)[0] > 1e-3  # measured 1.8e-3 (vs 3e-7 with the rounds)
 
 
 def test_adam_parity_windows_freeze_the_overlap(synth):
