@@ -131,9 +131,10 @@ def main(argv=None) -> int:
         t_end = time.perf_counter()
 
     h, w = frames.images.shape[1:3]
-    iters = len(next(iter(res.history.values()), [])) if res.history else 0
+    # history = the last solve's (the re-solve with the updated masks when it ran)
+    iters = len(res.history.get("objective", res.history.get("total", [])))
     print(f"\n{n} frames {w}x{h}, {len(edges)} directed pairs, model {args.config}, solver {args.solver} "
-          f"({iters} history entries), jax {jax.__version__} on {jax.devices()[0].platform}, "
+          f"({iters} iterations in the last solve), jax {jax.__version__} on {jax.devices()[0].platform}, "
           f"load average at end {os.getloadavg()[0]:.1f}")
     print("| stage | wall (s) | peak RSS in stage (MB) |\n|---|---|---|")
     for name, t0, t1 in stages:

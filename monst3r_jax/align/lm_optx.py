@@ -18,8 +18,9 @@ structured linear algebra:
   elsewhere, so any decrease of the weighted problem decreases the objective.
 
 Trade-off vs `solve_lm`: optimistix knows nothing about the diagonal depth block; with the default dense linear
-solvers (``lineax.AutoLinearSolver(well_posed=False)`` for Gauss-Newton, ``lineax.QR`` for LM) it materialises the (residuals x (N H W + 7N + 8E + 1)) Jacobian, so this is usable on small problems only
-(tests, a few thousand pixels). The structured IRLS/Schur solver (`lm.py`) is the fast default.
+solvers (``lineax.AutoLinearSolver(well_posed=False)`` for Gauss-Newton, ``lineax.QR`` for LM) it materialises
+the (residuals x (N H W + 7N + 8E + 1)) Jacobian, so this is usable on small problems only (tests, a few
+thousand pixels). The structured IRLS/Schur solver (`lm.py`) is the fast default.
 """
 
 from __future__ import annotations
