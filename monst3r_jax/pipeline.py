@@ -200,7 +200,9 @@ def single_frame_depth(frames, model, params, batch_size: int = 16, progress: bo
         arr = np.asarray(frames)
         if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
             raise InputError(f"frames array must be (N, H, W, 3) uint8, got {arr.shape} {arr.dtype}")
-        images = (arr.astype(np.float32) / 255.0 - 0.5) / 0.5
+        h, w = arr.shape[1:3]
+        images = Frames(images=arr, names=[f"frame_{i}" for i in range(len(arr))],
+                        original_sizes=[(w, h)] * len(arr)).normalized()
     n = len(images)
     if n == 0:
         raise InputError("single_frame_depth: no frames")
