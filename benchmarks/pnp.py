@@ -12,6 +12,7 @@ pair scale. Both methods get the same hypothesis count (cv2 ``iterationsCount``,
     python benchmarks/pnp.py --pairs 60 --iters 100   # quick
     python benchmarks/pnp.py --upsample 2         # 288x512 (pointmaps bilinearly resampled, focal x 2)
     python benchmarks/pnp.py --seed 1 --pairs 400 # another pair selection (held-out check)
+    python benchmarks/pnp.py --pairs 0 --repeats 1  # every bench edge (1160 pairs), accuracy with bootstrap CIs
     python benchmarks/pnp.py --xla default,tuned  # XLA:CPU option sets side by side (alternating rounds)
     python benchmarks/pnp.py --xla-default        # plain jax.jit (the package default is jit.compiler_options())
 
@@ -60,9 +61,9 @@ def _pred_sim():
 
 
 def build_problems(n_pairs: int, upsample: int, seed: int = 0):
-    """-> pts (B, H, W, 3) f32, mask (B, H, W), focal (B,), gt_c2w (B, 4, 4) f64."""
+    """-> pts (B, H, W, 3) f32, mask (B, H, W), focal (B,), gt_c2w (B, 4, 4) f64. n_pairs <= 0: every edge."""
     ps = _pred_sim()
-    per = -(-n_pairs // len(SCENES))
+    per = -(-n_pairs // len(SCENES)) if n_pairs > 0 else 10**9
     rng = np.random.default_rng(seed)
     pts_l, msk_l, f_l, gt_l = [], [], [], []
     for name in SCENES:
@@ -79,6 +80,7 @@ def build_problems(n_pairs: int, upsample: int, seed: int = 0):
             T = np.linalg.inv(gt["c2w"][i]) @ gt["c2w"][j]
             T[:3, 3] *= pr["scale"][r]
             pts_l.append(pts), msk_l.append(conf > 3), f_l.append(f), gt_l.append(T)
+    n_pairs = n_pairs if n_pairs > 0 else len(pts_l)
     pts, msk = np.stack(pts_l)[:n_pairs], np.stack(msk_l)[:n_pairs]
     focal, gt = np.array(f_l)[:n_pairs], np.stack(gt_l)[:n_pairs]
     if upsample > 1:
@@ -101,6 +103,14 @@ def pose_errors(c2w, gt):
     dR = np.einsum("bji,bjk->bik", c2w[:, :3, :3], gt[:, :3, :3])
     cos = np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)
     return np.degrees(np.arccos(cos)), np.linalg.norm(c2w[:, :3, 3] - gt[:, :3, 3], axis=-1)
+
+
+def paired_ci(ours, ref, stat, n_boot: int = 2000, seed: int = 0):
+    """stat(ours) - stat(ref) and its 95% paired-bootstrap interval (pairs resampled jointly)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(ours), (n_boot, len(ours)))
+    d = np.array([stat(ours[i]) - stat(ref[i]) for i in idx])
+    return stat(ours) - stat(ref), np.percentile(d, 2.5), np.percentile(d, 97.5)
 
 
 def run_cv2(pts, msk, focal, iters):
@@ -194,7 +204,7 @@ def main():
     sets = option_sets(a.xla)
     print(f"JAX option sets: {sets}; timings = min / median of {a.repeats} rounds, cv2 and every JAX set "
           f"alternating within each round (side by side in this process)\n")
-    rows, cmp_rows = [], []
+    rows, cmp_rows, ci_rows = [], [], []
     for it in (int(v) for v in a.iters.split(",")):
         solvers = {n: jax_solver(pts, msk, focal, it, min(a.chunk, B), o, **kw) for n, o in sets.items()}
         t_first = {n: first() for n, (_, first) in solvers.items()}
@@ -208,6 +218,13 @@ def main():
                 times[n].append(t)
         res["cv2"] = (c_cv, ok_cv)
         t_cv = min(times["cv2"])
+        err_cv = pose_errors(c_cv, gt)
+        for name in sets:
+            err = pose_errors(res[name][0], gt)
+            for k, what in ((0, "rotation"), (1, "translation")):
+                for sname, stat in (("median", np.median), ("p90", lambda v: np.percentile(v, 90)),
+                                    ("mean", np.mean)):
+                    ci_rows.append((it, name, what, sname) + paired_ci(err[k], err_cv[k], stat))
         for name in ("cv2", *sets):
             c, ok = res[name]
             r, t = pose_errors(c, gt)
@@ -234,6 +251,12 @@ def main():
     for it, name, tmin, tmed, cvmed, diff in cmp_rows:
         ref_med = next(r[3] for r in cmp_rows if r[0] == it and r[1] == ref)
         print(f"| {it} | {name} | {tmin:.2f} | {tmed:.2f} | {cvmed / tmed:.2f}x | {ref_med / tmed:.2f}x | {diff:.1e} |")
+    print(f"\nOurs minus cv2 on the same {B} pairs, 95% paired-bootstrap interval (2000 resamples); negative = "
+          "ours more accurate:\n")
+    print("| N hyp | JAX set | error | statistic | ours - cv2 | 95% interval |")
+    print("|---|---|---|---|---|---|")
+    for it, name, what, sname, d, lo, hi in ci_rows:
+        print(f"| {it} | {name} | {what} | {sname} | {d:+.4f} | [{lo:+.4f}, {hi:+.4f}] |")
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.mst import image_confidence, mst_init
-from monst3r_jax.align.objective import make_align_data, objective
+from monst3r_jax.align.objective import loss_report, make_align_data, objective
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.params import cam_to_world, depths, focal_values, intrinsics
 from monst3r_jax.outputs import unproject_to_world
@@ -173,7 +173,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
         timings["clean"] = time.perf_counter() - t
     return AlignResult(c2w=c2w, focals=f, intrinsics=k, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d,
                        conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(cam_to_world(params0)),
-                       losses={"total": float(total), **{k_: float(v) for k_, v in terms.items()}},
+                       losses=loss_report(total, terms),
                        timings=timings, history=hist, init_dynamic_masks=init_masks)
 
 

@@ -25,6 +25,7 @@ thousand pixels). The structured IRLS/Schur solver (`lm.py`) is the fast default
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -32,7 +33,6 @@ import numpy as np
 import optimistix as optx
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm import _flow_stats
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams, cam_to_world, intrinsics, pair_transforms, principal_point
 from monst3r_jax.geometry.camera import depth_to_points, transform_points
@@ -62,10 +62,11 @@ def raw_residuals(params: AlignParams, data: AlignData, cfg: AlignConfig, with_f
     return out
 
 
-def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, flow_scale, eps) -> dict:
+def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bool, eps):
     """IRLS weights at ``params`` (module docstring): 1/2 sum w r^2 has the objective's value and gradient
-    there (up to a constant). ``flow_scale`` (2,) = w_f / n_kept per direction, or None without the flow."""
-    r = raw_residuals(params, data, cfg, flow_scale is not None)
+    there (up to a constant). Returns ``(weights, gated)``: the flow weights come from the same pass over the
+    flows as the official gate (flow_i + flow_j > flow_loss_thre: flow weights 0) and the kept counts."""
+    r = raw_residuals(params, data, cfg, with_flow)
     e = params.pw_poses.shape[0]
 
     def inv_norm(v):
@@ -75,15 +76,22 @@ def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, flow_sc
     out = {"align_i": data.w_i[:e] * inv_norm(r["align_i"]) / data.area,
            "align_j": data.w_j[:e] * inv_norm(r["align_j"]) / data.area,
            "rr": wt * inv_norm(r["rr"]), "rt": wt * cfg.translation_weight * inv_norm(r["rt"])}
-    if flow_scale is not None:
-        for k, key in enumerate(("flow_i", "flow_j")):
+    gated = jnp.asarray(False)
+    if with_flow:
+        hub, mean_loss, n_kept = {}, [], []
+        for key, src in (("flow_i", data.ei[:e]), ("flow_j", data.ej[:e])):
             d = r[key]
             ad = jnp.abs(d)
             loss = jnp.where(ad < 1.0, 0.5 * d * d, ad - 0.5)
-            src = data.ei[:e] if key == "flow_i" else data.ej[:e]
             kept = data.static[src][:, None] & (loss < cfg.pxl_thre)
-            out[key] = flow_scale[k] * kept * jnp.where(ad < 1.0, 1.0, 1.0 / jnp.maximum(ad, 1.0))
-    return jax.tree.map(jax.lax.stop_gradient, out)
+            n = jnp.maximum(jnp.sum(kept, dtype=d.dtype), 1.0)
+            mean_loss.append(jnp.sum(jnp.where(kept, loss, 0.0)) / n)
+            n_kept.append(n)
+            hub[key] = kept * jnp.where(ad < 1.0, 1.0, 1.0 / jnp.maximum(ad, 1.0))
+        gated = (cfg.flow_loss_thre > 0) & (mean_loss[0] + mean_loss[1] > cfg.flow_loss_thre)
+        for k, key in enumerate(("flow_i", "flow_j")):
+            out[key] = jnp.where(gated, 0.0, cfg.flow_loss_weight / n_kept[k]) * hub[key]
+    return jax.tree.map(jax.lax.stop_gradient, out), gated
 
 
 def weighted_residuals(params: AlignParams, args):
@@ -98,6 +106,14 @@ def weighted_residuals(params: AlignParams, args):
 
 
 _INNER = {"gauss_newton": optx.GaussNewton, "lm": optx.LevenbergMarquardt}
+
+
+@eqx.filter_jit  # arrays traced; cfg, the solver, step count, flags and eps static (one compile per setting)
+def _outer_step(p, data, cfg, inner, inner_steps, with_flow, eps, epoch):
+    weights, _ = irls_weights(p, data, cfg, with_flow, jnp.asarray(eps, p.log_depth.dtype))
+    sol = optx.least_squares(weighted_residuals, inner, p, args=(data, cfg, weights), max_steps=inner_steps,
+                             throw=False)
+    return sol.value, sol.result, sol.stats["num_steps"], objective(sol.value, data, cfg, epoch=epoch)[0]
 
 
 def solve_lm_optx(params: AlignParams, data: AlignData, cfg: AlignConfig, solver: str = "gauss_newton",
@@ -119,25 +135,11 @@ def solve_lm_optx(params: AlignParams, data: AlignData, cfg: AlignConfig, solver
     # for rank-deficient systems (min-norm least squares); LM's damping makes QR well posed
     if linear_solver is None:
         linear_solver = lx.AutoLinearSolver(well_posed=False) if solver == "gauss_newton" else lx.QR()
-    ls = linear_solver
-    inner = _INNER[solver](rtol=1e-10, atol=1e-12, linear_solver=ls)
-
-    @jax.jit
-    def outer_step(p):
-        fs = None
-        if with_flow:
-            s = _flow_stats(p, data, cfg)
-            gate = (cfg.flow_loss_thre > 0) & (s[0] / s[1] + s[2] / s[3] > cfg.flow_loss_thre)
-            fs = jnp.where(gate, 0.0, cfg.flow_loss_weight / jnp.maximum(s[jnp.array([1, 3])], 1.0))
-        weights = irls_weights(p, data, cfg, fs, jnp.asarray(eps, p.log_depth.dtype))
-        sol = optx.least_squares(weighted_residuals, inner, p, args=(data, cfg, weights), max_steps=inner_steps,
-                                 throw=False)
-        return sol.value, sol.result, sol.stats["num_steps"], objective(sol.value, data, cfg, epoch=epoch)[0]
-
+    inner = _INNER[solver](rtol=1e-10, atol=1e-12, linear_solver=linear_solver)
     cur = float(objective(params, data, cfg, epoch=epoch)[0])
     hist, steps, results = [cur], [], []
     for _ in range(outer_iters):
-        trial, result, n_steps, new = outer_step(params)
+        trial, result, n_steps, new = _outer_step(params, data, cfg, inner, inner_steps, with_flow, eps, epoch)
         new = float(new)
         if not np.isfinite(new) or new >= cur:
             break

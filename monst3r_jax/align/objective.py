@@ -182,3 +182,8 @@ def objective(params: AlignParams, data: AlignData, cfg: AlignConfig, epoch=0):
     return jax.lax.cond(jnp.asarray(epoch) >= start,
                         lambda p: _terms(p, data, cfg, True),
                         lambda p: _terms(p, data, cfg, False), params)
+
+
+def loss_report(total, terms) -> dict:
+    """``{'total': ..., term: value}`` as Python floats for `AlignResult.losses`, without the flow_kept_* counts."""
+    return {"total": float(total), **{k: float(v) for k, v in terms.items() if not k.startswith("flow_kept")}}

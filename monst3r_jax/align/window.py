@@ -40,7 +40,7 @@ import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.mst import image_confidence, mst_init
-from monst3r_jax.align.objective import make_align_data, objective
+from monst3r_jax.align.objective import loss_report, make_align_data, objective
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.params import (
     BASE_SCALE,
@@ -352,5 +352,5 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
     return AlignResult(c2w=c2w, focals=K[:, 0, 0].copy(),
                        intrinsics=K, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d, conf=conf,
                        init_conf=im_conf.copy(), init_c2w=init_c2w,
-                       losses={"total": float(total), **{k_: float(v) for k_, v in terms.items()}},
+                       losses=loss_report(total, terms),
                        timings=timings, history=hist, init_dynamic_masks=init_masks)

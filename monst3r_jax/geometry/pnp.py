@@ -11,13 +11,18 @@ Algorithm (fixed shapes throughout):
    P3P on the first three (up to 4 roots in fixed slots, :mod:`pnp_p3p`), the 4th point picks the root.
 3. One sample of max(score_points, refine_points) valid points is drawn (all points when P is smaller).
    Every hypothesis is scored by its inlier count (reprojection error < ``threshold`` px, points behind
-   the camera are outliers) on the first ``score_points`` of them -- a preemptive scoring that makes the
-   cost independent of the image size.
+   the camera are outliers) on the first ``score_points`` of them, so the cost does not grow with the
+   image size; with more than 16 hypotheses, all are first scored on score_points / 8 and the best 16
+   then on all score_points (preemptive RANSAC).
 4. The best hypothesis is refined ``refine_rounds`` times on its inliers within the sample: damped
-   Gauss-Newton / Levenberg-Marquardt on the pixel reprojection error (analytic fixed-step solver by
-   default, or ``optimistix.least_squares``; or the object-space error of SQPnP), re-scoring after each
-   round; a round is kept unless it lost more than half of the inliers (a diverged fit). The final
-   inlier set and count are computed on all points.
+   Gauss-Newton / Levenberg-Marquardt (analytic fixed-step solver by default, or
+   ``optimistix.least_squares``) on the pixel reprojection error (or on SQPnP's object-space error, the
+   cost cv2 refits its inliers with), re-scoring after each round; a round is kept unless it lost more
+   than half of the inliers (a diverged fit). The final inlier set and count are computed on all points.
+   Defaults chosen on all 1160 bench pairs at 144x256 and 288x512 (BENCHMARKS.md, PnP section): 1024
+   refit points were as accurate as 2048 or 4096 for a third less time; 3 rounds of 2 steps (one more
+   re-selection of the inliers than 2 of 3) had the lower 288x512 rotation p90; the object cost had
+   3-6 % larger translation errors.
 
 Mapping to OpenCV: one cv2 RANSAC iteration = one minimal-model hypothesis (as we read OpenCV's
 solvepnp.cpp: EPnP on 5 points for the SQPNP flag), followed by an SQPnP refit on all final inliers;
@@ -38,15 +43,19 @@ from monst3r_jax.geometry.pnp_p3p import p3p
 from monst3r_jax.geometry.pnp_refine import (
     count_inliers,
     inlier_mask,
+    mask_index,
     refine_pose,
     refine_pose_gn,
     sample_masked,
+    select_ranked,
 )
 
 __all__ = ["PnPResult", "pnp_ransac", "fast_pnp", "focal_candidates", "DEFAULT_PNP_HYPOTHESES"]
 
 DEFAULT_PNP_HYPOTHESES = 128
 MIN_PNP_POINTS = 4
+_PREEMPT_KEEP = 16  # hypotheses that survive the first (ns / 8 points) scoring round
+_PREEMPT_MIN_POINTS = 32  # no preemption when ns / 8 would be fewer points than this
 _HI = jax.lax.Precision.HIGHEST  # full fp32 on GPU/TPU as well
 
 
@@ -108,9 +117,9 @@ def pnp_ransac(
     threshold: float = 5.0,
     refine: bool = True,
     score_points: int = 1024,
-    refine_points: int = 2048,
-    refine_rounds: int = 2,
-    refine_steps: int = 3,
+    refine_points: int = 1024,
+    refine_rounds: int = 3,
+    refine_steps: int = 2,
     refine_solver: str = "gn",
     refine_cost: str = "pixel",
     refine_min_keep: float = 0.5,
@@ -133,7 +142,7 @@ def pnp_ransac(
       refine_solver: "gn" (fixed-step analytic LM, default, fast) or "optimistix"
         (``optimistix.least_squares`` Gauss-Newton on the same residual; slower on CPU).
       refine_cost: "pixel" (reprojection error, default) or "object" (SQPnP's object-space error, what cv2
-        refits on its inliers; "gn" solver only). Same accuracy on the bench pairs (benchmarks/pnp.py).
+        refits on its inliers). See the module docstring for the measurements.
       refine_min_keep: a refinement round is kept when it keeps at least this fraction of the inliers
         (static float). 1.0 = never lose an inlier (the former rule: it rejected good refits that dropped
         a few near-threshold points); the default 0.5 only rejects diverged fits.
@@ -149,8 +158,8 @@ def pnp_ransac(
     _check_inputs(points, pixels, mask)
     if refine_solver not in ("gn", "optimistix"):
         raise ValueError(f"pnp_ransac: refine_solver must be 'gn' or 'optimistix', got {refine_solver!r}")
-    if refine_cost not in ("pixel", "object") or (refine_cost == "object" and refine_solver != "gn"):
-        raise ValueError(f"pnp_ransac: refine_cost must be 'pixel' or 'object' (gn solver), got {refine_cost!r}")
+    if refine_cost not in ("pixel", "object"):
+        raise ValueError(f"pnp_ransac: refine_cost must be 'pixel' or 'object', got {refine_cost!r}")
     P = points.shape[0]
     focal = jnp.asarray(focal, dtype)
     pp = jnp.broadcast_to(jnp.asarray(pp, dtype), (2,))
@@ -162,8 +171,8 @@ def pnp_ransac(
     X, U = jax.lax.optimization_barrier((X, U))
     valid = mask & jnp.isfinite(X[0]) & jnp.isfinite(X[1]) & jnp.isfinite(X[2])
     valid = valid & jnp.isfinite(U[0]) & jnp.isfinite(U[1]) & jnp.isfinite(focal) & (focal > 0)
-    cum = jnp.cumsum(valid.astype(jnp.int32))
-    n_valid = cum[-1]
+    vindex = mask_index(valid)
+    n_valid = vindex.count
     fs = jnp.where(n_valid > 0, focal, 1.0)
     thr = jnp.asarray(threshold, dtype) / fs
     k_hyp, k_score = jax.random.split(key)
@@ -172,7 +181,7 @@ def pnp_ransac(
     # and the refinement (all of it); only the final inlier count touches every point again.
     n_sample = max(score_points, refine_points if refine else 0)
     if P > n_sample:
-        sidx = sample_masked(k_score, valid, (n_sample,), cum)
+        sidx = sample_masked(k_score, valid, (n_sample,), vindex)
         Xs, Us, vs = X[:, sidx], U[:, sidx], valid[sidx]
         ns = score_points
     else:  # small problem: use every point for both
@@ -190,14 +199,15 @@ def pnp_ransac(
 
     # hypotheses: 4 distinct valid points each
     ranks = _distinct_ranks(k_hyp, n_valid, 4, (num_hypotheses,))  # (N, 4)
-    idx = jnp.clip(jnp.searchsorted(cum, ranks + 1, side="left"), 0, P - 1)
+    idx = select_ranked(vindex, ranks)
     xs4 = (jnp.stack([X[c][idx] for c in range(3)], -1) - mu) / sig  # (N, 4, 3)
     ms4 = (jnp.stack([U[c][idx] for c in range(2)], -1) - pp) / fs  # (N, 4, 2)
     ok4 = jnp.all(jnp.isfinite(xs4), (-2, -1)) & jnp.all(jnp.isfinite(ms4), (-2, -1))
     xs4, ms4 = jnp.where(ok4[:, None, None], xs4, 0.0), jnp.where(ok4[:, None, None], ms4, 0.0)
     bear = jnp.concatenate([ms4, jnp.ones_like(ms4[..., :1])], -1)
     bear = bear / jnp.linalg.norm(bear, axis=-1, keepdims=True)
-    Rs, ts, oks = p3p(bear[:, :3], xs4[:, :3])  # (N, 4, 3, 3), (N, 4, 3), (N, 4)
+    # one Newton polish suffices for a hypothesis (the refit follows); 3 cost 25% more P3P time, same accuracy
+    Rs, ts, oks = p3p(bear[:, :3], xs4[:, :3], newton_steps=1)  # (N, 4, 3, 3), (N, 4, 3), (N, 4)
 
     # the 4th point picks the root (smallest reprojection error, in front of the camera)
     c4 = jnp.einsum("nsij,nj->nsi", Rs, xs4[:, 3], precision=_HI) + ts  # (N, 4, 3)
@@ -209,8 +219,16 @@ def pnp_ransac(
     t_h = jnp.take_along_axis(ts, slot[:, None, None], 1)[:, 0]
     ok_h = jnp.isfinite(jnp.min(e4, -1))
 
-    scores = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
-    best = jnp.argmax(scores)
+    if num_hypotheses > _PREEMPT_KEEP and ns >= 8 * _PREEMPT_MIN_POINTS:
+        # preemptive scoring (Nister 2005): every hypothesis on the first ns/8 sample points, the best
+        # _PREEMPT_KEEP of those on all ns: scoring stops growing with the count (same accuracy, 1160 bench pairs)
+        s1 = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns // 8], ms[:, :ns // 8], vs[:ns // 8], thr), -1)
+        top = jax.lax.top_k(s1, _PREEMPT_KEEP)[1]
+        s2 = jnp.where(ok_h[top], count_inliers(R_h[top], t_h[top], xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
+        best, best_score = top[jnp.argmax(s2)], jnp.max(s2)
+    else:
+        scores = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
+        best, best_score = jnp.argmax(scores), jnp.max(scores)
     R, t = R_h[best], t_h[best]
 
     if refine:
@@ -221,7 +239,8 @@ def pnp_ransac(
                 R2, t2, ok2 = refine_pose_gn(R, t, xs, ms, w.astype(dtype), fs, steps=refine_steps,
                                              cost=refine_cost)
             else:
-                R2, t2, ok2 = refine_pose(R, t, xs, ms, w.astype(dtype), fs, max_steps=2 * refine_steps)
+                R2, t2, ok2 = refine_pose(R, t, xs, ms, w.astype(dtype), fs, max_steps=2 * refine_steps,
+                                          cost=refine_cost)
             w2 = inlier_mask(R2, t2, xs, ms, vs, thr)
             cnt2 = jnp.sum(w2, dtype=jnp.int32)
             # keep the refit unless it diverged (cv2 keeps its inlier refit unconditionally). Requiring
@@ -235,7 +254,7 @@ def pnp_ransac(
     t_world = sig * t - jnp.matmul(R, mu, precision=_HI)
     inl = inlier_mask(R, t_world, X, (U - pp[:, None]) / fs, valid, thr)  # final inliers on all points
     cnt = jnp.sum(inl, dtype=jnp.int32)
-    success = (n_valid >= MIN_PNP_POINTS) & (cnt >= min_inliers) & (scores[best] >= 0)
+    success = (n_valid >= MIN_PNP_POINTS) & (cnt >= min_inliers) & (best_score >= 0)
     success = success & jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t_world))
     eye = jnp.eye(3, dtype=dtype)
     R = jnp.where(success, R, eye)

@@ -20,14 +20,18 @@ Layout: points are **structure-of-arrays**, x (3, P) and m (2, P): elementwise w
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
 from monst3r_jax.geometry.rotation import rotvec_to_rotmat
 
-__all__ = ["count_inliers", "inlier_mask", "refine_pose", "refine_pose_gn", "sample_masked"]
+__all__ = ["MaskIndex", "count_inliers", "inlier_mask", "mask_index", "refine_pose", "refine_pose_gn",
+           "sample_masked", "select_ranked"]
 
 _MIN_DEPTH = 1e-6
 _HI = jax.lax.Precision.HIGHEST  # full fp32 on GPU/TPU as well
@@ -61,17 +65,60 @@ def count_inliers(R, t, x, m, valid, thr_norm):
     return jnp.sum(inlier_mask(R, t, x, m, valid, thr_norm), axis=-1, dtype=jnp.int32)
 
 
-def sample_masked(key, weights_mask, shape, cum=None):
+class MaskIndex(NamedTuple):
+    """Two-level running count of a (P,) bool mask, for finding its k-th True entry (:func:`select_ranked`).
+
+    A full (P,) cumsum is the slowest op of PnP on XLA:CPU (a reduce-window: ~0.14 ms for 37k pixels);
+    32-pixel words packed as bits + a cumsum over the words + a 5-step popcount search per query are exact
+    and ~10x cheaper for the ~1k queries PnP makes.
+    """
+
+    words: jax.Array  # (nw,) uint32, bit i of word w = mask[32 w + i] (padded with False)
+    cum: jax.Array  # (nw,) int32 inclusive running count of True entries per word
+    size: int  # P
+
+    @property
+    def count(self):
+        return self.cum[-1]
+
+
+def mask_index(mask) -> MaskIndex:
+    P = mask.shape[0]
+    nw = -(-P // 32)
+    bits = jnp.pad(mask, (0, nw * 32 - P)).reshape(nw, 32).astype(jnp.uint32)
+    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=1, dtype=jnp.uint32)  # distinct bits: sum = or
+    return MaskIndex(words, jnp.cumsum(jax.lax.population_count(words).astype(jnp.int32)), P)
+
+
+def select_ranked(index: MaskIndex, ranks):
+    """Position of the (rank + 1)-th True entry of the mask for each of ``ranks`` (any shape, int32, 0-based).
+
+    Same result as ``searchsorted(cumsum(mask), ranks + 1)``; ranks >= the count give an in-range garbage
+    index (callers gate on the count)."""
+    nw = index.cum.shape[0]
+    wi = jnp.clip(jnp.searchsorted(index.cum, ranks + 1, side="left"), 0, nw - 1)
+    k = ranks - jnp.where(wi > 0, index.cum[wi - 1], 0)  # rank within the word
+    word = index.words[wi]
+    pos = jnp.zeros_like(wi)
+    for width in (16, 8, 4, 2, 1):  # binary search for the bit: skip the low half when it holds <= k bits
+        low = jax.lax.population_count((word >> pos.astype(jnp.uint32)) & jnp.uint32((1 << width) - 1))
+        low = low.astype(jnp.int32)
+        skip = k >= low
+        k = jnp.where(skip, k - low, k)
+        pos = jnp.where(skip, pos + width, pos)
+    return jnp.clip(wi * 32 + pos, 0, index.size - 1).astype(jnp.int32)
+
+
+def sample_masked(key, weights_mask, shape, index: MaskIndex | None = None):
     """Indices drawn uniformly (with replacement) among the True entries of ``weights_mask`` (P,).
 
-    Inverse-CDF sampling on the cumulative count (pass ``cum`` = its cumsum to reuse it), so the shape is
-    static and it vmaps. With no True entry the indices are 0 (callers gate on the count).
+    Inverse-CDF sampling on the running count (pass ``index`` = :func:`mask_index` of the mask to reuse
+    it), so the shape is static and it vmaps. With no True entry the indices are in range but meaningless
+    (callers gate on the count).
     """
-    if cum is None:
-        cum = jnp.cumsum(weights_mask.astype(jnp.int32))
-    n = cum[-1]
-    r = jax.random.randint(key, shape, 0, jnp.maximum(n, 1))
-    return jnp.clip(jnp.searchsorted(cum, r + 1, side="left"), 0, weights_mask.shape[0] - 1)
+    index = mask_index(weights_mask) if index is None else index
+    r = jax.random.randint(key, shape, 0, jnp.maximum(index.count, 1))
+    return select_ranked(index, r)
 
 
 def _residuals(y, args):
@@ -83,16 +130,28 @@ def _residuals(y, args):
     return jnp.stack([c0 / zs - m[0], c1 / zs - m[1]]) * (f * w)
 
 
-def refine_pose(R0, t0, x, m, w, f, max_steps: int = 10):
-    """Least-squares reprojection refinement of a world-to-camera pose on weighted points.
+def _residuals_object(y, args):
+    """Weighted object-space residuals (3, K) (see :func:`_object_residuals`); same y and args as
+    :func:`_residuals` (f unused)."""
+    R0, x, m, w, _ = args
+    R = jnp.matmul(rotvec_to_rotmat(y[:3]), R0, precision=_HI)
+    return _object_residuals(R, y[3:], x, m) * jnp.sqrt(w)
 
-    R0 (3, 3), t0 (3,) start; x (3, K), m (2, K), w (K,) weights (1 for inliers, 0 otherwise); f scalar.
+
+def refine_pose(R0, t0, x, m, w, f, max_steps: int = 10, cost: str = "pixel"):
+    """Least-squares refinement of a world-to-camera pose on weighted points (``optimistix``).
+
+    R0 (3, 3), t0 (3,) start; x (3, K), m (2, K), w (K,) weights (1 for inliers, 0 otherwise); f scalar;
+    ``cost``: "pixel" (reprojection error) or "object" (SQPnP's object-space error).
     The rotation is parameterised as exp([omega]) R0 (a local update, no singularity), the translation
     directly. Returns (R, t, ok); ok is False when the solver produced non-finite values.
     """
+    if cost not in ("pixel", "object"):
+        raise ValueError(f"refine_pose: cost must be 'pixel' or 'object', got {cost!r}")
+    fn = _residuals if cost == "pixel" else _residuals_object
     y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
     solver = optx.GaussNewton(rtol=1e-5, atol=1e-7, linear_solver=lx.Normal(lx.Cholesky()))
-    sol = optx.least_squares(_residuals, solver, y0, args=(R0, x, m, w, f), max_steps=max_steps, throw=False)
+    sol = optx.least_squares(fn, solver, y0, args=(R0, x, m, w, f), max_steps=max_steps, throw=False)
     y = sol.value
     R = jnp.matmul(rotvec_to_rotmat(y[:3]), R0, precision=_HI)
     ok = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(R))
@@ -114,19 +173,28 @@ def _normal_equations(R, t, x, m, w, f):
     """
     q0, q1, q2 = _transform(R, jnp.zeros_like(t), x)
     c0, c1, z = q0 + t[0], q1 + t[1], q2 + t[2]
-    wz = w * (z > _MIN_DEPTH)
     zs = jnp.where(z > _MIN_DEPTH, z, 1.0)
-    sc = f / zs
+    sw = jnp.sqrt(w * (z > _MIN_DEPTH))  # the weights go on both factors as sqrt(w)
+    sc = f / zs * sw
     pu, pv = c0 / zs, c1 / zs
-    o = jnp.zeros_like(sc)
-    # (6, K) rows (contraction over the contiguous point axis is much faster on CPU than (K, 6))
-    Ju = jnp.stack([-q1 * pu * sc, (q2 + q0 * pu) * sc, -q1 * sc, sc, o, -pu * sc], 0)
-    Jv = jnp.stack([-(q1 * pv + q2) * sc, q0 * pv * sc, q0 * sc, o, sc, -pv * sc], 0)
-    J = jnp.concatenate([Ju, Jv], 1)  # (6, 2K)
-    r = jnp.concatenate([f * (pu - m[0]), f * (pv - m[1])])
-    Jw = J * jnp.concatenate([wz, wz])
-    Hm, g = jnp.matmul(Jw, J.T, precision=_HI), jnp.matmul(Jw, r, precision=_HI)
-    return Hm, g
+    ru, rv = f * (pu - m[0]) * sw, f * (pv - m[1]) * sw
+    # H and g are 27 sums of products over the contiguous point axis. The barrier materialises the 8 per-point
+    # quantities once; without it XLA recomputes them (divisions included) inside each of the 27 reductions.
+    # 1.5-2x faster on CPU than forming J (6, 2K) and a (6, 2K) x (2K, 6) matmul.
+    q0, q1, q2, pu, pv, sc, ru, rv = jax.lax.optimization_barrier((q0, q1, q2, pu, pv, sc, ru, rv))
+    Ju = (-q1 * pu * sc, (q2 + q0 * pu) * sc, -q1 * sc, sc, None, -pu * sc)  # None: structurally zero
+    Jv = (-(q1 * pv + q2) * sc, q0 * pv * sc, q0 * sc, None, sc, -pv * sc)
+
+    def pair_sum(a_u, a_v, b_u, b_v):
+        terms = [a * b for a, b in ((a_u, b_u), (a_v, b_v)) if a is not None and b is not None]
+        return sum(terms[1:], terms[0]) if terms else jnp.zeros_like(sc)
+
+    iu = np.triu_indices(6)
+    ent = [pair_sum(Ju[i], Jv[i], Ju[j], Jv[j]) for i, j in zip(*iu)]
+    ent += [pair_sum(Ju[i], Jv[i], ru, rv) for i in range(6)]
+    S = jnp.sum(jnp.stack(ent), axis=-1)  # (27,)
+    Hu = jnp.zeros((6, 6), S.dtype).at[iu].set(S[:21])
+    return Hu + jnp.triu(Hu, 1).T, S[21:]
 
 
 def _object_residuals(R, t, x, m):
@@ -147,20 +215,52 @@ def _cost_object(R, t, x, m, w):
 def _normal_equations_object(R, t, x, m, w):
     """Gauss-Newton H (6, 6) and g (6,) of the object-space residuals (rotation update on the left).
 
-    With q = R x, Q = I - v v^T / |v|^2 (symmetric, idempotent) and A = d c / d(omega, t) = [-[q]_x | I]
-    (3 x 6), the Jacobian of r = Q c is Q A: row k is A_k - v_k (v . A) / |v|^2.
+    With q = R x, Q = I - v v^T / n (n = |v|^2; symmetric, idempotent) and A = d c / d(omega, t) =
+    [-[q]_x | I] (3 x 6), the Jacobian of r = Q c is Q A, so per point H = A^T Q A = A^T A - a a^T / n with
+    a = A^T v = (q x v, v), and g = A^T Q c = A^T r = (q x r, r). Summed in closed form over the contiguous
+    point axis (the 3K x 6 Jacobian is never formed):
+      H_ww = sum(|q|^2) I - sum(q q^T) - sum(u u^T / n),   u = q x v
+      H_wt = [sum q]_x - sum(u v^T / n),   H_tt = sum(1) I - sum(v v^T / n).
     """
-    q0, q1, q2 = _transform(R, jnp.zeros_like(t), x)
-    o, one = jnp.zeros_like(q0), jnp.ones_like(q0)
-    A = (jnp.stack([o, q2, -q1, one, o, o]), jnp.stack([-q2, o, q0, o, one, o]),
-         jnp.stack([q1, -q0, o, o, o, one]))  # rows of -[q]_x | I, each (6, K)
+    q = _transform(R, jnp.zeros_like(t), x)
+    one = jnp.ones_like(m[0])
     v = (m[0], m[1], one)
-    nv2 = m[0] * m[0] + m[1] * m[1] + 1.0
-    sA = (v[0] * A[0] + v[1] * A[1] + A[2]) / nv2
-    J = jnp.concatenate([A[k] - v[k] * sA for k in range(3)], 1)  # (6, 3K)
-    r = _object_residuals(R, t, x, m).reshape(-1)
-    Jw = J * jnp.concatenate([w, w, w])
-    return jnp.matmul(Jw, J.T, precision=_HI), jnp.matmul(Jw, r, precision=_HI)
+    n_inv = 1.0 / (m[0] * m[0] + m[1] * m[1] + 1.0)
+    c = (q[0] + t[0], q[1] + t[1], q[2] + t[2])
+    s = (v[0] * c[0] + v[1] * c[1] + c[2]) * n_inv
+    r = tuple(c[k] - v[k] * s for k in range(3))
+    u = (q[1] - q[2] * v[1], q[2] * v[0] - q[0], q[0] * v[1] - q[1] * v[0])  # q x v (v_z = 1)
+    q, u, r, n_inv = jax.lax.optimization_barrier((q, u, r, n_inv))  # materialise once (see _normal_equations)
+    wn = w * n_inv
+    sums = {}
+    for i in range(3):
+        sums[f"q{i}"] = w * q[i]
+        sums[f"r{i}"] = w * r[i]
+        sums[f"qxr{i}"] = w * (q[(i + 1) % 3] * r[(i + 2) % 3] - q[(i + 2) % 3] * r[(i + 1) % 3])
+        for j in range(3):
+            sums[f"uv{i}{j}"] = wn * u[i] * v[j]
+            if j >= i:
+                sums[f"qq{i}{j}"] = w * q[i] * q[j]
+                sums[f"uu{i}{j}"] = wn * u[i] * u[j]
+                sums[f"vv{i}{j}"] = wn * v[i] * v[j]
+    sums["w"] = w
+    keys = list(sums)
+    tot = dict(zip(keys, jnp.sum(jnp.stack([sums[k] for k in keys]), axis=-1)))
+
+    def sym(name, i, j):
+        return tot[f"{name}{min(i, j)}{max(i, j)}"]
+
+    qq2 = tot["qq00"] + tot["qq11"] + tot["qq22"]
+    sq = (tot["q0"], tot["q1"], tot["q2"])
+    skew = ((0.0, -sq[2], sq[1]), (sq[2], 0.0, -sq[0]), (-sq[1], sq[0], 0.0))  # [sum q]_x
+    Hww = [[(qq2 if i == j else 0.0) - sym("qq", i, j) - sym("uu", i, j) for j in range(3)] for i in range(3)]
+    Hwt = [[skew[i][j] - tot[f"uv{i}{j}"] for j in range(3)] for i in range(3)]
+    Htt = [[(tot["w"] if i == j else 0.0) - sym("vv", i, j) for j in range(3)] for i in range(3)]
+    top = [Hww[i] + Hwt[i] for i in range(3)]
+    bot = [[Hwt[j][i] for j in range(3)] + Htt[i] for i in range(3)]
+    Hm = jnp.stack([jnp.stack([jnp.asarray(e, tot["w"].dtype) for e in row]) for row in top + bot])
+    g = jnp.stack([tot["qxr0"], tot["qxr1"], tot["qxr2"], tot["r0"], tot["r1"], tot["r2"]])
+    return Hm, g
 
 
 def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, cost: str = "pixel"):

@@ -7,7 +7,7 @@ import scipy.optimize
 from scipy.spatial.transform import Rotation
 
 from monst3r_jax.geometry.pnp import pnp_ransac
-from monst3r_jax.geometry.pnp_refine import refine_pose_gn
+from monst3r_jax.geometry.pnp_refine import refine_pose, refine_pose_gn
 
 
 def _small_angle_deg(Ra, Rb):
@@ -41,6 +41,11 @@ def test_object_cost_reaches_float64_optimum():
     assert bool(ok)
     assert _small_angle_deg(Rj, R_ref) < 2e-3
     assert np.linalg.norm(np.asarray(tj) - t_ref) < 2e-4 * np.linalg.norm(t_ref)
+    # the optimistix refiner on the same cost reaches the same minimiser
+    Ro, to, oko = jax.jit(lambda *a: refine_pose(*a, f, max_steps=16, cost="object"))(*args)
+    assert bool(oko)
+    assert _small_angle_deg(Ro, R_ref) < 2e-3
+    assert np.linalg.norm(np.asarray(to) - t_ref) < 2e-4 * np.linalg.norm(t_ref)
     # and it is a different estimator from the pixel one (weights points by depth^2): not the same pose
     Rp, _, _ = jax.jit(lambda *a: refine_pose_gn(*a, f, steps=8))(*args)
     assert _small_angle_deg(Rp, R_ref) > 1e-3
@@ -92,3 +97,51 @@ def test_refit_kept_when_it_drops_near_threshold_points():
     assert np.sum(err_new < 0.5 * err_old) >= 3, (err_new, err_old)  # the former rule left these unrefined
     assert err_new.mean() < 0.7 * err_old.mean(), (err_new, err_old)
     assert np.all(err_new < err_old + 1e-2), (err_new, err_old)
+
+
+def test_object_normal_equations_match_autodiff():
+    """The closed-form A^T Q A sums equal J^T W J and J^T W r of the object residuals (float64 autodiff)."""
+    from monst3r_jax.geometry.pnp_refine import _normal_equations_object, _object_residuals
+    from monst3r_jax.geometry.rotation import rotvec_to_rotmat
+
+    rng = np.random.default_rng(5)
+    K = 50
+    R0 = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    t0 = np.array([0.3, -0.2, 3.0])
+    x, m = rng.normal(size=(3, K)), rng.normal(scale=0.4, size=(2, K))
+    w = rng.uniform(0.0, 2.0, K)  # general (not only 0/1) weights
+    with jax.enable_x64():
+        args = [jnp.asarray(a, jnp.float64) for a in (R0, t0, x, m, w)]
+
+        def res(y):
+            R = rotvec_to_rotmat(y[:3]) @ args[0]
+            return _object_residuals(R, args[1] + y[3:], args[2], args[3])  # (3, K)
+
+        y0 = jnp.zeros(6, jnp.float64)
+        J = jax.jacfwd(res)(y0)  # (3, K, 6)
+        r = res(y0)
+        H_ref = jnp.einsum("k,ika,ikb->ab", args[4], J, J)
+        g_ref = jnp.einsum("k,ika,ik->a", args[4], J, r)
+        H, g = _normal_equations_object(*args)
+        np.testing.assert_allclose(np.asarray(H), np.asarray(H_ref), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10, atol=1e-10)
+
+
+def test_select_ranked_matches_cumsum_search():
+    """The bit-packed two-level index finds the same k-th True entry as searchsorted(cumsum(mask), k + 1)."""
+    from monst3r_jax.geometry.pnp_refine import mask_index, select_ranked
+
+    rng = np.random.default_rng(0)
+    for P, frac in ((37, 0.5), (1000, 0.03), (4097, 0.9), (64, 1.0), (96, 0.0)):
+        mask = rng.random(P) < frac
+        ix = mask_index(jnp.asarray(mask))
+        n = int(mask.sum())
+        assert int(ix.count) == n
+        if n == 0:
+            assert 0 <= int(select_ranked(ix, jnp.zeros(3, jnp.int32))[0]) < P  # in range, gated by callers
+            continue
+        ranks = np.concatenate([np.arange(min(n, 50)), [n - 1], rng.integers(0, n, 200)]).astype(np.int32)
+        expect = np.searchsorted(np.cumsum(mask), ranks + 1, side="left")
+        got = np.asarray(jax.jit(select_ranked)(ix, jnp.asarray(ranks)))
+        np.testing.assert_array_equal(got, expect)
+        assert mask[got].all()
