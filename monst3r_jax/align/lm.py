@@ -47,7 +47,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -55,9 +54,7 @@ from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.lm_blocks import FlowLin, Tables, build_tables, decode, retract
 from monst3r_jax.align.lm_schur import lm_direction
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
-from monst3r_jax.align.params import AlignParams, cam_to_world, intrinsics
-from monst3r_jax.geometry.egoflow import ego_flow
-from monst3r_jax.geometry.robust import masked_smooth_l1_parts
+from monst3r_jax.align.params import AlignParams
 from monst3r_jax.jit import tuned_jit
 
 # LLVM -O1 for the two LM programs: compiles 1.6x faster (26 -> 17 s for the room_orbit step, loaded machine) and
@@ -90,28 +87,6 @@ class LMConfig:
     tile_pixels: int | None = 8192
 
 
-def _flow_stats(params: AlignParams, data: AlignData, cfg: AlignConfig):
-    """(sum_i, n_kept_i, sum_j, n_kept_j) of the official flow penalty at ``params``."""
-    c = cfg.chunk_size
-    ep = data.ei.shape[0]
-    c2w, K = cam_to_world(params), intrinsics(params)
-    depth = jnp.exp(params.log_depth)
-    rows = jnp.minimum(jnp.arange(ep), data.flow_ij.shape[0] - 1)  # padding re-reads the last edge (masked)
-    xs = dict(ei=data.ei, ej=data.ej, valid=data.valid, rows=rows)
-    xs = jax.tree.map(lambda a: a.reshape((ep // c, c) + a.shape[1:]), xs)
-
-    def chunk(x):
-        i, j = x["ei"], x["ej"]
-        x = dict(x, fij=data.flow_ij[x["rows"]], fji=data.flow_ji[x["rows"]])
-        mi = (data.static[i] & x["valid"][:, None, None])[:, None]
-        mj = (data.static[j] & x["valid"][:, None, None])[:, None]
-        a = masked_smooth_l1_parts(ego_flow(depth[i], K[i], K[j], c2w[i], c2w[j]), x["fij"], mi, 1.0, cfg.pxl_thre)
-        b = masked_smooth_l1_parts(ego_flow(depth[j], K[j], K[i], c2w[j], c2w[i]), x["fji"], mj, 1.0, cfg.pxl_thre)
-        return jnp.stack(list(a) + list(b))
-
-    return jnp.sum(jax.lax.map(chunk, xs), 0)
-
-
 @tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU)
 def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     """(objective with the held gate, official objective, flow_i + flow_j, kept flow elements (2,)).
@@ -132,7 +107,7 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
 def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated, kept,
           max_dl=None, tile=None):
     """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays;
-    ``kept`` (2,): the flow normalisers at ``params`` (from `_evaluate`; `_flow_stats` computes the same)."""
+    ``kept`` (2,): the flow normalisers at ``params`` (from `_evaluate`)."""
     pose_fixed, depth_fixed, focal_fixed = fixed
     st = decode(params, cfg.norm_pw_scale)
     fl = None

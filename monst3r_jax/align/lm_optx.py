@@ -37,6 +37,7 @@ from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams, cam_to_world, intrinsics, pair_transforms, principal_point
 from monst3r_jax.geometry.camera import depth_to_points, transform_points
 from monst3r_jax.geometry.egoflow import ego_flow
+from monst3r_jax.geometry.robust import smooth_l1
 
 
 def raw_residuals(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bool) -> dict:
@@ -64,8 +65,8 @@ def raw_residuals(params: AlignParams, data: AlignData, cfg: AlignConfig, with_f
 
 def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bool, eps):
     """IRLS weights at ``params`` (module docstring): 1/2 sum w r^2 has the objective's value and gradient
-    there (up to a constant). Returns ``(weights, gated)``: the flow weights come from the same pass over the
-    flows as the official gate (flow_i + flow_j > flow_loss_thre: flow weights 0) and the kept counts."""
+    there (up to a constant). The flow weights come from the same pass over the flows as the official gate
+    (flow_i + flow_j > flow_loss_thre: flow weights 0) and the kept counts."""
     r = raw_residuals(params, data, cfg, with_flow)
     e = params.pw_poses.shape[0]
 
@@ -76,13 +77,12 @@ def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, with_fl
     out = {"align_i": data.w_i[:e] * inv_norm(r["align_i"]) / data.area,
            "align_j": data.w_j[:e] * inv_norm(r["align_j"]) / data.area,
            "rr": wt * inv_norm(r["rr"]), "rt": wt * cfg.translation_weight * inv_norm(r["rt"])}
-    gated = jnp.asarray(False)
     if with_flow:
         hub, mean_loss, n_kept = {}, [], []
         for key, src in (("flow_i", data.ei[:e]), ("flow_j", data.ej[:e])):
             d = r[key]
             ad = jnp.abs(d)
-            loss = jnp.where(ad < 1.0, 0.5 * d * d, ad - 0.5)
+            loss = smooth_l1(d, 0.0)
             kept = data.static[src][:, None] & (loss < cfg.pxl_thre)
             n = jnp.maximum(jnp.sum(kept, dtype=d.dtype), 1.0)
             mean_loss.append(jnp.sum(jnp.where(kept, loss, 0.0)) / n)
@@ -91,7 +91,7 @@ def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, with_fl
         gated = (cfg.flow_loss_thre > 0) & (mean_loss[0] + mean_loss[1] > cfg.flow_loss_thre)
         for k, key in enumerate(("flow_i", "flow_j")):
             out[key] = jnp.where(gated, 0.0, cfg.flow_loss_weight / n_kept[k]) * hub[key]
-    return jax.tree.map(jax.lax.stop_gradient, out), gated
+    return jax.tree.map(jax.lax.stop_gradient, out)
 
 
 def weighted_residuals(params: AlignParams, args):
@@ -110,7 +110,7 @@ _INNER = {"gauss_newton": optx.GaussNewton, "lm": optx.LevenbergMarquardt}
 
 @eqx.filter_jit  # arrays traced; cfg, the solver, step count, flags and eps static (one compile per setting)
 def _outer_step(p, data, cfg, inner, inner_steps, with_flow, eps, epoch):
-    weights, _ = irls_weights(p, data, cfg, with_flow, jnp.asarray(eps, p.log_depth.dtype))
+    weights = irls_weights(p, data, cfg, with_flow, jnp.asarray(eps, p.log_depth.dtype))
     sol = optx.least_squares(weighted_residuals, inner, p, args=(data, cfg, weights), max_steps=inner_steps,
                              throw=False)
     return sol.value, sol.result, sol.stats["num_steps"], objective(sol.value, data, cfg, epoch=epoch)[0]

@@ -226,9 +226,7 @@ def _normal_equations_object(R, t, x, m, w):
     one = jnp.ones_like(m[0])
     v = (m[0], m[1], one)
     n_inv = 1.0 / (m[0] * m[0] + m[1] * m[1] + 1.0)
-    c = (q[0] + t[0], q[1] + t[1], q[2] + t[2])
-    s = (v[0] * c[0] + v[1] * c[1] + c[2]) * n_inv
-    r = tuple(c[k] - v[k] * s for k in range(3))
+    r = tuple(_object_residuals(R, t, x, m))
     u = (q[1] - q[2] * v[1], q[2] * v[0] - q[0], q[0] * v[1] - q[1] * v[0])  # q x v (v_z = 1)
     q, u, r, n_inv = jax.lax.optimization_barrier((q, u, r, n_inv))  # materialise once (see _normal_equations)
     wn = w * n_inv

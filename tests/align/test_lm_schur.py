@@ -21,7 +21,6 @@ from jax import enable_x64
 from lm_synth import perturb, problem
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm import _flow_stats
 from monst3r_jax.align.lm_blocks import FlowLin, build_tables, decode, n_cams, retract
 from monst3r_jax.align.lm_schur import lm_direction
 from monst3r_jax.align.objective import make_align_data, objective
@@ -54,7 +53,7 @@ def _residuals(z, params, data, fixed):
     return ri, rj, fi, fj, rr, rt
 
 
-def _weights(res, data, stats, A):
+def _weights(res, data, kept, A):
     ri, rj, fi, fj, rr, rt = res
     e = ri.shape[0]
     wa = data.w_i[:e] / jnp.maximum(jnp.linalg.norm(ri, axis=-1), EPS)
@@ -66,7 +65,7 @@ def _weights(res, data, stats, A):
         return jnp.where(ad < 1, 1.0, 1.0 / ad) * (loss < CFG.pxl_thre) * A * CFG.flow_loss_weight / cnt
 
     wt = A * CFG.temporal_smoothing_weight
-    return (wa, wb, hub(fi, stats[1]), hub(fj, stats[3]),
+    return (wa, wb, hub(fi, kept[0]), hub(fj, kept[1]),
             wt / jnp.maximum(jnp.linalg.norm(rr, axis=-1), EPS),
             wt * CFG.translation_weight / jnp.maximum(jnp.linalg.norm(rt, axis=-1), EPS))
 
@@ -91,11 +90,12 @@ def test_schur_step_equals_dense_gauss_newton():
         K, npix = n_cams(n, e), n * h * w
         A = float(data.area)
         fixed = 1
-        stats = _flow_stats(params, data, CFG)
-        fl = FlowLin(scale=A * CFG.flow_loss_weight / stats[jnp.array([1, 3])], pxl_thre=CFG.pxl_thre)
+        _, terms0 = objective(params, data, CFG, epoch=CFG.flow_start_iter)
+        kept = jnp.stack([terms0["flow_kept_i"], terms0["flow_kept_j"]])  # the flow normalisers
+        fl = FlowLin(scale=A * CFG.flow_loss_weight / kept, pxl_thre=CFG.pxl_thre)
         tab = build_tables(data.ei, data.ej, data.valid)
         z0 = jnp.zeros(npix + K)
-        wts = _weights(_residuals(z0, params, data, fixed), data, stats, A)
+        wts = _weights(_residuals(z0, params, data, fixed), data, kept, A)
         r0 = _weighted(z0, params, data, -1, wts)
         J = jax.jit(jax.jacfwd(_weighted), static_argnums=3)(z0, params, data, -1, wts)
         H, g = np.asarray(J.T @ J), np.asarray(J.T @ r0)
