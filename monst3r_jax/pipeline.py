@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 
@@ -97,25 +96,13 @@ def _pair_viewer_reconstruction(pairs: PairsData) -> Reconstruction:
                           conf=conf, init_conf=conf.copy(), dynamic_masks=np.zeros((n, h, w), bool))
 
 
-@functools.cache
-def _batched_pnp():
-    """One jitted, vmapped PnP over frames (built once per process, compiled once per shape)."""
-    import jax
-
-    from monst3r_jax.geometry.pnp import fast_pnp
-    from monst3r_jax.jit import compiler_options
-
-    # XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (BENCHMARKS.md, "XLA:CPU compiler options")
-    return jax.jit(jax.vmap(lambda p, m, f, k: fast_pnp(p, f, m, key=k), in_axes=(0, 0, None, 0)),
-                   compiler_options=compiler_options())
-
-
 def _feedforward_reconstruction(pairs: PairsData, ref: int) -> Reconstruction:
     """oneref pairs (ref, j): frame j's points in the ref camera -> per-frame focal + PnP pose + depth."""
     import jax
     import jax.numpy as jnp
 
     from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
+    from monst3r_jax.geometry.pnp import jitted_fast_pnp
 
     n, (h, w) = pairs.n_frames, pairs.hw
     order = np.argsort(pairs.edges[:, 1])
@@ -126,7 +113,8 @@ def _feedforward_reconstruction(pairs: PairsData, ref: int) -> Reconstruction:
     ref_pts = pairs.pts1[order][ref]
     f_ref = float(estimate_focal_knowing_depth(jnp.asarray(ref_pts[None]), pp[:1])[0])
     keys = jax.random.split(jax.random.key(0), n)
-    _, c2w, ok = _batched_pnp()(jnp.asarray(pts), jnp.asarray(conf > 3.0), jnp.float32(f_ref), keys)
+    pnp = jitted_fast_pnp(batched=True)
+    _, c2w, ok = pnp(jnp.asarray(pts), jnp.asarray(conf > 3.0), keys, jnp.float32(f_ref))
     c2w = np.asarray(c2w, np.float64)
     c2w[ref] = np.eye(4)
     w2c = np.linalg.inv(c2w)

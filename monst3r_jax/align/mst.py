@@ -36,7 +36,7 @@ from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.params import BASE_SCALE, AlignParams, encode_params
 from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
 from monst3r_jax.geometry.pair_viewer import cv2_pnp
-from monst3r_jax.geometry.pnp import fast_pnp
+from monst3r_jax.geometry.pnp import jitted_fast_pnp
 from monst3r_jax.geometry.procrustes import rigid_points_registration
 from monst3r_jax.utils import to_device_shared
 
@@ -110,23 +110,10 @@ def _pnp(pts3d, focal, mask, method: str, key, niter_cv2: int):
     key = jax.random.key(0) if key is None else key  # fast_pnp's default, made explicit for the jit
     pts, msk = jnp.asarray(pts3d, jnp.float32), jnp.asarray(mask)
     if focal is None:  # focal search over the official grid
-        f, c2w, ok = _jitted_fast_pnp(True)(pts, msk, key)
+        f, c2w, ok = jitted_fast_pnp(search_focal=True)(pts, msk, key)
     else:
-        f, c2w, ok = _jitted_fast_pnp(False)(pts, msk, key, jnp.float32(focal))
+        f, c2w, ok = jitted_fast_pnp()(pts, msk, key, jnp.float32(focal))
     return float(f), np.asarray(c2w, np.float64), bool(ok)
-
-
-@functools.cache
-def _jitted_fast_pnp(search_focal: bool):
-    """fast_pnp compiled once per process (and per image shape): op-by-op dispatch of the RANSAC cost more
-    than the solve. Same compiler options as pipeline._batched_pnp."""
-    from monst3r_jax.jit import compiler_options
-
-    if search_focal:
-        fn = lambda p, m, k: fast_pnp(p, None, m, key=k)  # noqa: E731
-    else:
-        fn = lambda p, m, k, f: fast_pnp(p, f, m, key=k)  # noqa: E731
-    return jax.jit(fn, compiler_options=compiler_options())
 
 
 def mst_init(pairs: PairsData, cfg: AlignConfig | None = None, parity: bool = True, pnp: str = "cv2",

@@ -33,6 +33,7 @@ early when its confidence (0.99) is reached; we always run the fixed count.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -50,7 +51,7 @@ from monst3r_jax.geometry.pnp_refine import (
     select_ranked,
 )
 
-__all__ = ["PnPResult", "pnp_ransac", "fast_pnp", "focal_candidates", "DEFAULT_PNP_HYPOTHESES"]
+__all__ = ["PnPResult", "pnp_ransac", "fast_pnp", "jitted_fast_pnp", "focal_candidates", "DEFAULT_PNP_HYPOTHESES"]
 
 DEFAULT_PNP_HYPOTHESES = 128
 MIN_PNP_POINTS = 4
@@ -327,3 +328,18 @@ def fast_pnp(
         return cands[b], res.c2w[b], res.success[b]
     res = run(jnp.asarray(focal, dtype))
     return jnp.asarray(focal, dtype), res.c2w, res.success
+
+
+@functools.cache
+def jitted_fast_pnp(search_focal: bool = False, batched: bool = False):
+    """:func:`fast_pnp` jitted once per process (compiled once per shape) with the package's XLA:CPU options
+    (``monst3r_jax.jit.compiler_options``: 1.1-1.5x faster RANSAC); op-by-op dispatch would cost more than
+    the solve. Call as ``fn(pts3d, mask, key)`` (``search_focal``) or ``fn(pts3d, mask, key, focal)``;
+    ``batched``: vmapped over the leading axis of pts3d, mask and key (one focal for all)."""
+    from monst3r_jax.jit import compiler_options
+
+    if search_focal:
+        fn, axes = (lambda p, m, k: fast_pnp(p, None, m, key=k)), (0, 0, 0)
+    else:
+        fn, axes = (lambda p, m, k, f: fast_pnp(p, f, m, key=k)), (0, 0, 0, None)
+    return jax.jit(jax.vmap(fn, in_axes=axes) if batched else fn, compiler_options=compiler_options())
