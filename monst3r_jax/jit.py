@@ -92,5 +92,31 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
         return jax.config.jax_compilation_cache_dir
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # every program, however quick to compile: a fresh `align` process otherwise recompiles ~100 small ones
+    # (eager ops, the mask and PnP kernels; room_orbit's self-mask stage 17.5 s in a new process at the 1 s
+    # default vs 6.3 s with all cached and 3.7 s warm in-process). The entries are small (85 of them: 1 MB).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
+
+
+def materialize(tree, live):
+    """Write the arrays of ``tree`` to memory once, so XLA reads them instead of re-fusing their producers
+    into every consumer.
+
+    Why: ``jax.lax.optimization_barrier`` does not do this on XLA:CPU (the CPU pipeline expands the barriers
+    before fusion). A fused elementwise chain that feeds a broadcasting consumer is then recomputed for every
+    element of the broadcast: the LM flow weights (mask, residual, Huber weight; (D, 2, P)) were re-evaluated
+    for each of the 7 Jacobian rows in two fusions that took 1.35 of the ~5 s of one room_orbit LM step.
+    On the CPU the values pass through one branch of a ``lax.cond``; XLA compiles a branch as its own
+    computation, whose results are buffers. ``live``: a traced bool that is True at run time and that the
+    compiler cannot fold (e.g. ``n >= 0`` for a scanned frame index; a conditional on a constant is removed);
+    the other branch, never taken, returns zeros. Elsewhere (GPU, TPU: a conditional there reads its
+    predicate on the host) this is ``optimization_barrier``.
+    """
+    if jax.default_backend() != "cpu":
+        return jax.lax.optimization_barrier(tree)
+    import jax.numpy as jnp
+
+    leaves, tdef = jax.tree_util.tree_flatten(tree)
+    out = jax.lax.cond(live, lambda xs: list(xs), lambda xs: [jnp.zeros_like(x) for x in xs], leaves)
+    return jax.tree_util.tree_unflatten(tdef, out)

@@ -23,13 +23,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-import shutil
-import tempfile
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import PIL.Image
 from scipy.spatial.transform import Rotation
 
+from monst3r_jax.atomic import atomic_dir
 from monst3r_jax.eval.trajectory import read_intrinsics, read_tum, write_intrinsics, write_tum
 
 
@@ -152,12 +152,12 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
                              ("init_conf", rec.init_conf, (n, h, w)), ("dynamic_masks", rec.dynamic_masks, (n, h, w))]:
         if tuple(np.shape(arr)) != shape:
             raise ValueError(f"Reconstruction.{name} has shape {np.shape(arr)}, expected {shape}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        write_tum(tmp / "pred_traj.txt", rec.c2w, quat_order="xyzw" if tum_standard else "wxyz")
-        write_intrinsics(tmp / "pred_intrinsics.txt", rec.intrinsics)
-        dyn = rec.dynamic_masks.astype(bool)
+    dyn = rec.dynamic_masks.astype(bool)
+    world = rec.world_points()
+    keep = rec.conf > min_conf_thr
+    glb_keep = rec.init_conf > min_conf_thr
+
+    def frames(tmp):
         for i in range(n):
             np.save(tmp / f"frame_{i:04d}.npy", rec.depths[i].astype(np.float32))
             PIL.Image.fromarray(rec.images[i]).save(tmp / f"frame_{i:04d}.png")
@@ -165,29 +165,36 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
             np.save(tmp / f"init_conf_{i}.npy", _safe_log(rec.init_conf[i]))
             PIL.Image.fromarray(dyn[i].astype(np.uint8) * 255).save(tmp / f"dynamic_mask_{i}.png")
             PIL.Image.fromarray(_dilate(dyn[i], mask_dilation)).save(tmp / f"enlarged_dynamic_mask_{i}.png")
-        world = rec.world_points()
-        keep = rec.conf > min_conf_thr
+
+    def small(tmp):
+        write_tum(tmp / "pred_traj.txt", rec.c2w, quat_order="xyzw" if tum_standard else "wxyz")
+        write_intrinsics(tmp / "pred_intrinsics.txt", rec.intrinsics)
         write_ply(tmp / "points.ply", world[keep], rec.images[keep], dyn[keep].astype(np.uint8), rec.conf[keep])
-        glb_keep = rec.init_conf > min_conf_thr
-        if glb:
-            write_glb(tmp / "scene.glb", rec, world[glb_keep], rec.images[glb_keep])
         if colmap:
             static = keep & ~dyn
             write_colmap(tmp / "colmap", rec, world[static], rec.images[static])
+
+    def npz(tmp):
         np.savez_compressed(tmp / "reconstruction.npz", images=rec.images, c2w=rec.c2w, intrinsics=rec.intrinsics,
                             depths=rec.depths.astype(np.float32), conf=rec.conf.astype(np.float32),
                             init_conf=rec.init_conf.astype(np.float32), dynamic_masks=dyn,
                             pts3d=world.astype(np.float32))
+
+    def viewers(tmp):
+        if glb:
+            write_glb(tmp / "scene.glb", rec, world[glb_keep], rec.images[glb_keep])
         if report:
             from monst3r_jax.report import write_report
 
             write_report(tmp, rec, rec.meta)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+    with atomic_dir(out) as tmp:
+        # independent files, written side by side (PNG/zlib encoding and the plots release the GIL): the
+        # room_orbit folder (24 frames at 144x256) took 3.8 s in sequence
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            jobs = [pool.submit(job, tmp) for job in (viewers, npz, frames, small)]
+        for job in jobs:
+            job.result()  # re-raises the first failure; atomic_dir then removes the folder
     return out
 
 

@@ -44,3 +44,26 @@ def test_enable_compilation_cache_writes_entries(tmp_path):
     off = subprocess.run([sys.executable, "-c", "from monst3r_jax.jit import enable_compilation_cache as e;"
                           "print(e())"], env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert off == "None"
+
+
+def test_materialize_passes_values_through_and_survives_compilation():
+    from monst3r_jax.jit import materialize
+
+    x = jax.random.normal(jax.random.PRNGKey(2), (6, 5, 32))
+    idx = jnp.arange(6)
+
+    def f(x, idx):
+        def body(c, k):
+            w = jnp.where(x[k] > 0.3, 1.0 / jnp.maximum(jnp.abs(x[k]), 1.0), 0.0)  # (5, 32) fused chain
+            (w,) = materialize((w,), k >= 0)
+            return c + jnp.sum(w[None] * x[k][:, None], (1, 2)), None  # broadcasting consumer
+
+        return jax.lax.scan(body, jnp.zeros(5), idx)[0]
+
+    xd = np.asarray(x, np.float64)
+    w = np.where(xd > 0.3, 1.0 / np.maximum(np.abs(xd), 1.0), 0.0)
+    ref = np.einsum("kip,kjp->j", w, xd)  # float64 reference of the same sums
+    out = jax.jit(f)(x, idx)
+    np.testing.assert_allclose(np.asarray(out, np.float64), ref, rtol=1e-5, atol=1e-5)
+    # the point of materialize: the conditional (its buffer boundary) is still in the optimised program
+    assert "conditional(" in jax.jit(f).lower(x, idx).compile().as_text()

@@ -44,6 +44,7 @@ from monst3r_jax.align.params import (
     signed_expm1_parity,
 )
 from monst3r_jax.geometry.rotation import quat_xyzw_to_rotmat, rotmat_to_quat_xyzw, rotvec_to_rotmat, signed_log1p
+from monst3r_jax.jit import materialize
 
 
 class Tables(NamedTuple):
@@ -252,7 +253,8 @@ def align_lin(n, ld, st: LinState, data: AlignData, tab: Tables, eps, rows=None)
     r = X.T[None] - b - st.pu[e][:, :, None]
     nr = jnp.sqrt(jnp.sum(r * r, 1))
     wgt = c / jnp.maximum(nr, eps)
-    return AlignLin(r=r, w=wgt, val=c * nr, a=a.T, phi=dphi.T, b=b)
+    # one buffer each: r, w and b feed a dozen fusions and batched dots (jit.materialize)
+    return AlignLin(*materialize((r, wgt, c * nr, a.T, dphi.T, b), jnp.asarray(n) >= 0))
 
 
 class FlowTerms(NamedTuple):
@@ -321,9 +323,9 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     pi = [(f * iz, z, (cx * 1e-6 - f * ac[0]) * iz * iz), (z, f * iz, (cy * 1e-6 - f * ac[1]) * iz * iz)]
     g = [tuple(sum(Ro[:, i, j, None] * pc[j] for j in range(3)) for i in range(3)) for pc in pi]
     foc = (ac[0] * iz * (f / FOCAL_BREAK), ac[1] * iz * (f / FOCAL_BREAK))
-    # materialise the shared per-pixel factors: fused into the 26 row slices below they are recomputed
-    # for every slice (measured ~4x slower)
-    g, wv, foc, zt, ac = jax.lax.optimization_barrier((g, wv, foc, zt, ac))
+    # materialise the shared per-pixel factors: fused into the 26 row slices below they would be recomputed
+    # for every slice (jit.materialize: optimization_barrier does not stop XLA:CPU's fusion)
+    g, wv, foc, zt, ac, mf = materialize((g, wv, foc, zt, ac, mf), n >= 0)
     ddep = tuple(dtr[:, i, None] * ddisp[None] for i in range(3))  # (D, P) d wv / d log-depth
     rnt, drt = tuple(rn[i][None] for i in range(3)), tuple(dray[i][None] for i in range(3))
     sphi = [dot3(g[c], drt) + foc[c] for c in range(2)]  # dq_c/dphi
@@ -345,9 +347,9 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     kept = m[:, None] & (loss < fl.pxl_thre)
     hub = jnp.where(ad < 1.0, 1.0, 1.0 / jnp.maximum(ad, 1.0))
     wgt = hub * kept * fl.scale[v][:, None, None]
-    # materialise once: otherwise XLA fuses the whole chain above into every consumer of Jc (the GEMMs
-    # over P and the reductions), recomputing it per output element (measured ~5x slower)
-    return FlowTerms(*jax.lax.optimization_barrier((d, wgt, loss * kept, Jd, J7)), E=E)
+    # materialise once: otherwise XLA fuses the weight chain above into every consumer (the 7-row broadcasts
+    # of the Jacobian products, the reductions), recomputing it per output element (jit.materialize)
+    return FlowTerms(*materialize((d, wgt, loss * kept, Jd, J7), n >= 0), E=E)
 
 
 def temporal_blocks(st: LinState, w_t: float, tw: float, eps):

@@ -63,8 +63,9 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     F = jnp.concatenate([jnp.broadcast_to(al.a[None], (d_, 3, p_)), jnp.broadcast_to(al.phi[None], (d_, 3, p_)),
                          al.b, jnp.ones((d_, 1, p_), dt)], 1)  # (D, 10, P)
     Fw = F * al.w[:, None]
-    M = jnp.einsum("dkp,dlp->dkl", Fw, F)  # (D, 10, 10)
-    G = jnp.einsum("dkp,dmp->dkm", Fw, al.r)  # (D, 10, 3)
+    # one batched dot for the moments and the gradient moments (two cost 1.4x as much on XLA:CPU)
+    MG = jnp.einsum("dkp,dlp->dkl", Fw, jnp.concatenate([F, al.r], 1))  # (D, 10, 13)
+    M, G = MG[..., :10], MG[..., 10:]  # (D, 10, 10), (D, 10, 3)
     Hc = [(M.reshape(d_, 100) @ jnp.asarray(ALIGN_CC, dt)).reshape(d_, 14, 14)]
     gc = [G.reshape(d_, 30) @ jnp.asarray(ALIGN_C.reshape(30, 14), dt)]
     own_idx = jnp.concatenate([pose_n, jnp.array([fi])])

@@ -128,6 +128,32 @@ def _sample(img, x, y):
     return map_coordinates(img, [y, x], order=1, mode="nearest")
 
 
+def _kth_nonneg(bits, k):
+    """k-th smallest (0-based) of the int32 bit patterns ``bits`` of non-negative floats (NaN bits never count).
+
+    Non-negative IEEE floats order like their bit patterns, so 31 halvings of [0, bits(inf)] on the count
+    ``#(bits <= t)`` land exactly on the k-th value: 31 vectorised passes instead of a sort."""
+    def body(_, c):
+        lo, hi = c
+        mid = lo + (hi - lo) // 2
+        ok = jnp.sum(bits <= mid) >= k + 1
+        return jnp.where(ok, lo, mid + 1), jnp.where(ok, mid, hi)
+
+    lo, _ = jax.lax.fori_loop(0, 31, body, (jnp.int32(0), jnp.int32(0x7F800000)))
+    return jax.lax.bitcast_convert_type(lo, jnp.float32)
+
+
+def masked_median_nonneg(x, valid):
+    """``nanmedian(where(valid, x, nan))`` of non-negative float32 x (mean of the two middle values for an even
+    count, NaN when nothing is valid), exact, ~5x faster than the sort on XLA:CPU (per (144, 256) map)."""
+    x = x.astype(jnp.float32)
+    valid = valid & ~jnp.isnan(x)
+    bits = jax.lax.bitcast_convert_type(jnp.where(valid, jnp.abs(x), jnp.nan), jnp.int32)
+    n = jnp.sum(valid)
+    m = 0.5 * (_kth_nonneg(bits, (n - 1) // 2) + _kth_nonneg(bits, n // 2))
+    return jnp.where(n > 0, m, jnp.nan)
+
+
 def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConfig):
     """One directed map (source n, target m); all (H, W) / (3, 3) / (4, 4) / (2, H, W).
 
@@ -152,8 +178,8 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
     e_depth = jnp.abs(jnp.log(jnp.maximum(z_nm, 1e-6) / jnp.maximum(d_m, 1e-6)))
 
     n_ok = jnp.sum(valid)
-    med_f = jnp.nanmedian(jnp.where(valid, e_flow, jnp.nan))
-    med_d = jnp.nanmedian(jnp.where(valid, e_depth, jnp.nan))
+    med_f = masked_median_nonneg(e_flow, valid)  # both errors are >= 0 (a norm, an abs)
+    med_d = masked_median_nonneg(e_depth, valid)
     vote = e_flow > cfg.alpha * jnp.maximum(med_f, cfg.min_flow_scale)
     if cfg.beta > 0:
         vote = vote | (e_depth > cfg.beta * jnp.maximum(med_d, cfg.min_depth_scale))

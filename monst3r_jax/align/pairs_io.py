@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import zipfile
 import zlib
 
 import numpy as np
 
+from monst3r_jax.atomic import atomic_path
 from monst3r_jax.utils import aligned_empty
 
 _REQUIRED = ("edges", "pts1", "conf1", "pts2", "conf2", "images")
@@ -176,13 +176,5 @@ def save_pairs(path, data: PairsData) -> None:
             arrays[k] = getattr(data, k)
     if data.meta:
         arrays["meta"] = np.asarray(data.meta)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".pairs_", suffix=".npz.tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)

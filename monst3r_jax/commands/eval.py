@@ -108,7 +108,6 @@ class _NetworkReconstructor:
     def _single_frame(self, seq_out: Path, images: list, run: dict) -> None:
         """NYU-v2 (official eval_depth): each image on its own, no alignment -> seq_out/frame_0000.npy
         at network resolution (the metrics resize it to the GT size with INTER_CUBIC)."""
-        import os
 
         import numpy as np
 
@@ -121,10 +120,10 @@ class _NetworkReconstructor:
         # load_eval_frames duplicates a lone image (the official pair); the depth needs only the first
         frames = load_eval_frames(images, size=self.args.size, crop=not run.get("no_crop", False))
         depth = single_frame_depth(frames.images[:1], model, params, batch_size=1)[0]
-        seq_out.mkdir(parents=True, exist_ok=True)
-        tmp = seq_out / f".frame_0000.{os.getpid()}.tmp.npy"  # atomic: a half-written file is never "done"
-        np.save(tmp, depth)
-        os.replace(tmp, seq_out / "frame_0000.npy")
+        from monst3r_jax.atomic import atomic_path
+
+        with atomic_path(seq_out / "frame_0000.npy", suffix=".npy") as tmp:  # a half-written file is never "done"
+            np.save(tmp, depth)
 
 
 def _settings(args, **extra) -> dict:

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from monst3r_jax.atomic import atomic_path, atomic_write_text
 from monst3r_jax.eval.depth import depth_metrics
 from monst3r_jax.eval.pose import pose_metrics
-from monst3r_jax.eval.trajectory import atomic_write_text, read_tum
+from monst3r_jax.eval.trajectory import read_tum
 
 METRICS_FILE = "metrics.json"
 # the synthetic bench's depth protocols (bench README §4): s&s (lad2) and median scale, capped at 70 m
@@ -383,7 +384,6 @@ def export_script(data_root) -> Path:
 def export_scene_pairs(scene_dir, out_npz, frames: int = 0, script=None) -> Path:
     """Saved-pairs file of a bench scene via ``export_pairs.py SCENE OUT [--frames N]`` (no --flow: the
     alignment computes its own DIS flow, as the official run did). Cached: an existing file is reused."""
-    import os
     import subprocess
     import sys
 
@@ -392,14 +392,12 @@ def export_scene_pairs(scene_dir, out_npz, frames: int = 0, script=None) -> Path
         return out_npz
     script = Path(script) if script else export_script(Path(scene_dir).parent)
     out_npz.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_npz.with_name(f".{out_npz.stem}.{os.getpid()}.tmp.npz")  # .npz so np.savez keeps the name
-    cmd = [sys.executable, str(script), str(scene_dir), str(tmp)] + (["--frames", str(frames)] if frames else [])
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        tmp.unlink(missing_ok=True)
-        last = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["(no output)"]
-        raise RuntimeError(f"{script} failed on {scene_dir} (exit {r.returncode}): {last[0]}")
-    os.replace(tmp, out_npz)
+    with atomic_path(out_npz, suffix=".npz") as tmp:  # .npz so np.savez keeps the name
+        cmd = [sys.executable, str(script), str(scene_dir), str(tmp)] + (["--frames", str(frames)] if frames else [])
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            last = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["(no output)"]
+            raise RuntimeError(f"{script} failed on {scene_dir} (exit {r.returncode}): {last[0]}")
     return out_npz
 
 

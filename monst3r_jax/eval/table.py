@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
+from monst3r_jax.atomic import atomic_write_text
 from monst3r_jax.eval.depth import METRIC_KEYS, aggregate_depth_metrics
-from monst3r_jax.eval.trajectory import atomic_write_text
 
 PAPER_MONST3R: dict[str, dict[str, float | None]] = {
     "sintel_depth": {"abs_rel": 0.335, "delta_1_25": 0.585},

@@ -14,12 +14,12 @@ All poses are camera-to-world 4x4 float64. Writes are atomic (temporary file + `
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from monst3r_jax.atomic import atomic_write_text
 
 QUAT_ORDERS = ("wxyz", "xyzw")
 
@@ -36,21 +36,6 @@ def _check_c2w(c2w: np.ndarray, name: str = "c2w") -> np.ndarray:
     if not np.all(np.isfinite(c2w)):
         raise ValueError(f"{name} contains non-finite values")
     return c2w
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def c2w_to_tum_rows(c2w: np.ndarray, quat_order: str = "wxyz") -> np.ndarray:

@@ -34,6 +34,7 @@ import numpy as np
 
 from monst3r_jax.geometry.camera import intrinsics_matrix, pose_inverse, transform_points
 from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
+from monst3r_jax.jit import tuned_jit
 
 __all__ = ["PairViewerResult", "pair_viewer", "pair_viewer_focals_scores", "cv2_pnp", "jax_pnp"]
 
@@ -113,18 +114,19 @@ def jax_pnp(pts3d, mask, focal, pp, key=None, **kwargs):
     return c2w, ok
 
 
-@functools.cache
-def _jax_pnp_batched():
-    """One jitted, vmapped pure-JAX PnP (cached: compiled once per input shape, not per call)."""
+def _jax_pnp_vmapped(pts, masks, focals, pp):
+    """The pure-JAX PnP over a batch (B, H, W, 3), (B, H, W), (B,) with one principal point (2,)."""
     from monst3r_jax.geometry.pnp import fast_pnp
-    from monst3r_jax.jit import compiler_options
 
-    def one(p, m, f, pp):
+    def one(p, m, f):
         _, c2w, ok = fast_pnp(p, f, m, pp=pp, key=jax.random.key(0))
         return c2w, ok
 
-    # XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (BENCHMARKS.md, "XLA:CPU compiler options")
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)), compiler_options=compiler_options())
+    return jax.vmap(one)(pts, masks, focals)
+
+
+# XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (BENCHMARKS.md, "XLA:CPU compiler options")
+_jax_pnp_batched = tuned_jit(_jax_pnp_vmapped)
 
 
 _focal_jit = jax.jit(estimate_focal_knowing_depth, static_argnames=("mode", "n_iter"))
@@ -132,8 +134,8 @@ _focal_jit = jax.jit(estimate_focal_knowing_depth, static_argnames=("mode", "n_i
 
 def _pnp_all(pnp, pts, masks, focals, pp):
     """pts (B, H, W, 3), masks (B, H, W), focals (B,) -> c2w (B, 4, 4), ok (B,)."""
-    if isinstance(pnp, str) and pnp == "jax":
-        return _jax_pnp_batched()(pts, masks, focals, pp)
+    if isinstance(pnp, str) and pnp == "jax":  # inside the caller's jit: no nested compiler options
+        return (_jax_pnp_vmapped if isinstance(pts, jax.core.Tracer) else _jax_pnp_batched)(pts, masks, focals, pp)
     fn: Callable = cv2_pnp if isinstance(pnp, str) and pnp == "cv2" else pnp
     if not callable(fn):
         raise ValueError(f"pair_viewer: pnp must be 'jax', 'cv2' or a callable, got {pnp!r}")
@@ -144,6 +146,10 @@ def _pnp_all(pnp, pts, masks, focals, pp):
 def pair_viewer(pred1_pts, pred1_conf, pred2_pts, pred2_conf, pnp="jax", min_conf_thr: float = 3.0):
     """Two-view poses, intrinsics and depths (see the module docstring). Shapes (..., 2, H, W[, 3])."""
     p1, c1, p2, c2 = _check(pred1_pts, pred1_conf, pred2_pts, pred2_conf)
+    if isinstance(pnp, str) and pnp == "jax" and not isinstance(p1, jax.core.Tracer):
+        # one compiled program instead of ~20 eager ops (each traced and dispatched per call, and compiled
+        # again in every new process): room_orbit's self masks call this 12 times
+        return _pair_viewer_jit(p1, c1, p2, c2, min_conf_thr=float(min_conf_thr))
     batch = p1.shape[:-4]
     H, W = p1.shape[-3:-1]
     scores, focals, pp = pair_viewer_focals_scores(p1, c1, c2)
@@ -178,3 +184,8 @@ def pair_viewer(pred1_pts, pred1_conf, pred2_pts, pred2_conf, pnp="jax", min_con
         rel_poses=rel,
         pnp_success=ok,
     )
+
+
+@functools.partial(tuned_jit, static_argnames=("min_conf_thr",))
+def _pair_viewer_jit(p1, c1, p2, c2, min_conf_thr):
+    return pair_viewer(p1, c1, p2, c2, pnp="jax", min_conf_thr=min_conf_thr)

@@ -45,6 +45,7 @@ from monst3r_jax.geometry.pnp_refine import (
     count_inliers,
     inlier_mask,
     mask_index,
+    refine_inliers_gn,
     refine_pose,
     refine_pose_gn,
     sample_masked,
@@ -165,13 +166,10 @@ def pnp_ransac(
     focal = jnp.asarray(focal, dtype)
     pp = jnp.broadcast_to(jnp.asarray(pp, dtype), (2,))
 
-    # structure-of-arrays (3, P) / (2, P): contiguous rows are much faster on CPU (see pnp_refine);
-    # the barrier keeps XLA from fusing the transpose into its consumers (measured several times slower)
-    X = jnp.stack([points[:, 0], points[:, 1], points[:, 2]])
-    U = jnp.stack([pixels[:, 0], pixels[:, 1]])
-    X, U = jax.lax.optimization_barrier((X, U))
-    valid = mask & jnp.isfinite(X[0]) & jnp.isfinite(X[1]) & jnp.isfinite(X[2])
-    valid = valid & jnp.isfinite(U[0]) & jnp.isfinite(U[1]) & jnp.isfinite(focal) & (focal > 0)
+    # Full-resolution passes read the (P, 3) / (P, 2) inputs directly: the validity test here and the final
+    # inlier mask (one fused loop over the columns). Transposing to (3, P) first cost more than both.
+    valid = mask & jnp.all(jnp.isfinite(points), -1) & jnp.all(jnp.isfinite(pixels), -1)
+    valid = valid & jnp.isfinite(focal) & (focal > 0)
     vindex = mask_index(valid)
     n_valid = vindex.count
     fs = jnp.where(n_valid > 0, focal, 1.0)
@@ -179,14 +177,15 @@ def pnp_ransac(
     k_hyp, k_score = jax.random.split(key)
 
     # One sample of valid points serves the normalisation, the hypothesis ranking (its first score_points)
-    # and the refinement (all of it); only the final inlier count touches every point again.
+    # and the refinement (all of it); only the final inlier count touches every point again. The sample is
+    # structure-of-arrays (3, S) / (2, S): contiguous rows are much faster on CPU (see pnp_refine).
     n_sample = max(score_points, refine_points if refine else 0)
     if P > n_sample:
         sidx = sample_masked(k_score, valid, (n_sample,), vindex)
-        Xs, Us, vs = X[:, sidx], U[:, sidx], valid[sidx]
+        Xs, Us, vs = points[sidx].T, pixels[sidx].T, valid[sidx]
         ns = score_points
     else:  # small problem: use every point for both
-        Xs, Us, vs = X, U, valid
+        Xs, Us, vs = points.T, pixels.T, valid
         ns = P
     Xs, Us = jnp.where(vs, Xs, 0.0), jnp.where(vs, Us, 0.0)
     # normalisation (float32 conditioning): centred, unit RMS radius; undone on the translation at the end
@@ -201,8 +200,8 @@ def pnp_ransac(
     # hypotheses: 4 distinct valid points each
     ranks = _distinct_ranks(k_hyp, n_valid, 4, (num_hypotheses,))  # (N, 4)
     idx = select_ranked(vindex, ranks)
-    xs4 = (jnp.stack([X[c][idx] for c in range(3)], -1) - mu) / sig  # (N, 4, 3)
-    ms4 = (jnp.stack([U[c][idx] for c in range(2)], -1) - pp) / fs  # (N, 4, 2)
+    xs4 = (points[idx] - mu) / sig  # (N, 4, 3)
+    ms4 = (pixels[idx] - pp) / fs  # (N, 4, 2)
     ok4 = jnp.all(jnp.isfinite(xs4), (-2, -1)) & jnp.all(jnp.isfinite(ms4), (-2, -1))
     xs4, ms4 = jnp.where(ok4[:, None, None], xs4, 0.0), jnp.where(ok4[:, None, None], ms4, 0.0)
     bear = jnp.concatenate([ms4, jnp.ones_like(ms4[..., :1])], -1)
@@ -232,7 +231,10 @@ def pnp_ransac(
         best, best_score = jnp.argmax(scores), jnp.max(scores)
     R, t = R_h[best], t_h[best]
 
-    if refine:
+    if refine and refine_solver == "gn" and refine_cost == "pixel":  # default: fused passes, same arithmetic
+        R, t, _, _ = refine_inliers_gn(R, t, xs, ms, vs, thr, fs, rounds=refine_rounds, steps=refine_steps,
+                                       min_keep=refine_min_keep)
+    elif refine:
         w = inlier_mask(R, t, xs, ms, vs, thr)
         cnt = jnp.sum(w, dtype=jnp.int32)
         for _ in range(refine_rounds):
@@ -253,7 +255,9 @@ def pnp_ransac(
 
     # back to world units: c = R (x - mu) / sig + t  (up to the camera-frame scale sig) -> t_w = sig t - R mu
     t_world = sig * t - jnp.matmul(R, mu, precision=_HI)
-    inl = inlier_mask(R, t_world, X, (U - pp[:, None]) / fs, valid, thr)  # final inliers on all points
+    # final inliers on all points, column views of the (P, 3) / (P, 2) inputs (XLA fuses them into one loop)
+    cols = (points[:, 0], points[:, 1], points[:, 2])
+    inl = inlier_mask(R, t_world, cols, ((pixels[:, 0] - pp[0]) / fs, (pixels[:, 1] - pp[1]) / fs), valid, thr)
     cnt = jnp.sum(inl, dtype=jnp.int32)
     success = (n_valid >= MIN_PNP_POINTS) & (cnt >= min_inliers) & (best_score >= 0)
     success = success & jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t_world))

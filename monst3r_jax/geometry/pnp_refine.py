@@ -5,6 +5,9 @@ Two refiners share one residual definition (pixel reprojection error, y = (rotve
 * :func:`refine_pose_gn` (default): a fixed number of damped Gauss-Newton (Levenberg-Marquardt) steps
   with the analytic 2x6 Jacobian per point and 6x6 normal equations. Fixed trip count, no while loop:
   cheap under vmap (measured ~0.25 ms per step for 4k points on a loaded 2-core CPU).
+* :func:`refine_inliers_gn`: pnp_ransac's default loop (refine_pose_gn rounds on the current inliers, each
+  followed by their re-selection) with one fused pass per pose for the normal equations, the cost and the
+  inlier mask (:func:`_pixel_system`), the 6x6 solve and the rotation update as fused elementwise code.
 * :func:`refine_pose` : ``optimistix.least_squares`` with Gauss-Newton + normal-equation Cholesky on the
   same residual function ``_residuals(y, args)``. Same optimum, but ~1.7 ms per step on CPU for 8k
   points (materialised Jacobian in a while loop; the default QR / LM variants were 5-10x slower still),
@@ -28,10 +31,10 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from monst3r_jax.geometry.rotation import rotvec_to_rotmat
+from monst3r_jax.geometry.rotation import rotvec_to_rotmat, skew
 
-__all__ = ["MaskIndex", "count_inliers", "inlier_mask", "mask_index", "refine_pose", "refine_pose_gn",
-           "sample_masked", "select_ranked"]
+__all__ = ["MaskIndex", "count_inliers", "inlier_mask", "mask_index", "refine_inliers_gn", "refine_pose",
+           "refine_pose_gn", "sample_masked", "select_ranked"]
 
 _MIN_DEPTH = 1e-6
 _HI = jax.lax.Precision.HIGHEST  # full fp32 on GPU/TPU as well
@@ -96,7 +99,9 @@ def select_ranked(index: MaskIndex, ranks):
     Same result as ``searchsorted(cumsum(mask), ranks + 1)``; ranks >= the count give an in-range garbage
     index (callers gate on the count)."""
     nw = index.cum.shape[0]
-    wi = jnp.clip(jnp.searchsorted(index.cum, ranks + 1, side="left"), 0, nw - 1)
+    # unrolled binary search: the default "scan" method is an XLA while loop (per-iteration dispatch on CPU)
+    wi = jnp.searchsorted(index.cum, ranks + 1, side="left", method="scan_unrolled")
+    wi = jnp.clip(wi, 0, nw - 1)
     k = ranks - jnp.where(wi > 0, index.cum[wi - 1], 0)  # rank within the word
     word = index.words[wi]
     pos = jnp.zeros_like(wi)
@@ -164,6 +169,15 @@ def _cost(R, t, x, m, w, f):
     return f * f * jnp.sum(w * ((c0 / zs - m[0]) ** 2 + (c1 / zs - m[1]) ** 2))
 
 
+def _row_sums(rows):
+    """Sums over the (contiguous) point axis of a list of equally shaped (..., K) arrays -> (..., len(rows)).
+
+    Stacked in groups of 7: XLA:CPU emits each group as one concatenate fusion (+ one reduction), whereas a
+    single stack of ~30 rows became one fusion per row plus a copy into the stack (measured 1.6x slower for
+    the pixel normal equations; groups of more than 8 rows fall back to the slow form)."""
+    return jnp.concatenate([jnp.sum(jnp.stack(rows[i:i + 7], -2), -1) for i in range(0, len(rows), 7)], -1)
+
+
 def _normal_equations(R, t, x, m, w, f):
     """Gauss-Newton H (6, 6) and g (6,) of the residuals at the pose (rotation update on the left).
 
@@ -171,17 +185,34 @@ def _normal_equations(R, t, x, m, w, f):
     r_u = f (p_u - m_u), r_v = f (p_v - m_v); d r_u / d(omega, t) = (q x a_u, a_u) with a_u = s (1, 0, -p_u)
     and d r_v = (q x a_v, a_v) with a_v = s (0, 1, -p_v)  (since d c / d omega = -[q]_x).
     """
+    H, g, _, _, _ = _pixel_system(R, t, x, m, w, f)
+    return H, g
+
+
+def _pixel_system(R, t, x, m, w, f, valid=None, thr_norm=None):
+    """One fused pass over the points: normal equations (see :func:`_normal_equations`) and :func:`_cost`
+    at the pose with weights ``w``, or, when ``valid`` and ``thr_norm`` are given, with the inlier mask of
+    the pose (:func:`inlier_mask`; ``w`` unused). Returns (H, g, cost, mask (K,) bool or None, count ())."""
     q0, q1, q2 = _transform(R, jnp.zeros_like(t), x)
     c0, c1, z = q0 + t[0], q1 + t[1], q2 + t[2]
-    zs = jnp.where(z > _MIN_DEPTH, z, 1.0)
-    sw = jnp.sqrt(w * (z > _MIN_DEPTH))  # the weights go on both factors as sqrt(w)
+    front = z > _MIN_DEPTH
+    mask = None
+    if valid is not None:
+        e2 = (c0 - z * m[0]) ** 2 + (c1 - z * m[1]) ** 2
+        mask = valid & front & (e2 < (thr_norm * z) ** 2)
+        w = mask.astype(t.dtype)
+    zs = jnp.where(front, z, 1.0)
+    sw = jnp.sqrt(w * front)  # the weights go on both factors as sqrt(w)
     sc = f / zs * sw
     pu, pv = c0 / zs, c1 / zs
     ru, rv = f * (pu - m[0]) * sw, f * (pv - m[1]) * sw
-    # H and g are 27 sums of products over the contiguous point axis. The barrier materialises the 8 per-point
-    # quantities once; without it XLA recomputes them (divisions included) inside each of the 27 reductions.
+    # _cost's term (behind the camera, z <= _MIN_DEPTH, it divides by _MIN_DEPTH instead of dropping the point)
+    pu2, pv2 = jnp.where(front, pu, c0 / _MIN_DEPTH), jnp.where(front, pv, c1 / _MIN_DEPTH)
+    cst = w * ((pu2 - m[0]) ** 2 + (pv2 - m[1]) ** 2)
+    # H, g and the cost are 28 sums over the contiguous point axis. The barrier materialises the
+    # per-point quantities once; without it XLA recomputes them (divisions included) inside each reduction.
     # 1.5-2x faster on CPU than forming J (6, 2K) and a (6, 2K) x (2K, 6) matmul.
-    q0, q1, q2, pu, pv, sc, ru, rv = jax.lax.optimization_barrier((q0, q1, q2, pu, pv, sc, ru, rv))
+    q0, q1, q2, pu, pv, sc, ru, rv, cst = jax.lax.optimization_barrier((q0, q1, q2, pu, pv, sc, ru, rv, cst))
     Ju = (-q1 * pu * sc, (q2 + q0 * pu) * sc, -q1 * sc, sc, None, -pu * sc)  # None: structurally zero
     Jv = (-(q1 * pv + q2) * sc, q0 * pv * sc, q0 * sc, None, sc, -pv * sc)
 
@@ -192,9 +223,11 @@ def _normal_equations(R, t, x, m, w, f):
     iu = np.triu_indices(6)
     ent = [pair_sum(Ju[i], Jv[i], Ju[j], Jv[j]) for i, j in zip(*iu)]
     ent += [pair_sum(Ju[i], Jv[i], ru, rv) for i in range(6)]
-    S = jnp.sum(jnp.stack(ent), axis=-1)  # (27,)
+    ent += [cst]
+    S = _row_sums(ent)  # (28,)
     Hu = jnp.zeros((6, 6), S.dtype).at[iu].set(S[:21])
-    return Hu + jnp.triu(Hu, 1).T, S[21:]
+    count = jnp.sum(mask, dtype=jnp.int32) if mask is not None else None
+    return Hu + jnp.triu(Hu, 1).T, S[21:27], f * f * S[27], mask, count
 
 
 def _object_residuals(R, t, x, m):
@@ -243,7 +276,7 @@ def _normal_equations_object(R, t, x, m, w):
                 sums[f"vv{i}{j}"] = wn * v[i] * v[j]
     sums["w"] = w
     keys = list(sums)
-    tot = dict(zip(keys, jnp.sum(jnp.stack([sums[k] for k in keys]), axis=-1)))
+    tot = dict(zip(keys, _row_sums([sums[k] for k in keys])))
 
     def sym(name, i, j):
         return tot[f"{name}{min(i, j)}{max(i, j)}"]
@@ -259,6 +292,46 @@ def _normal_equations_object(R, t, x, m, w):
     Hm = jnp.stack([jnp.stack([jnp.asarray(e, tot["w"].dtype) for e in row]) for row in top + bot])
     g = jnp.stack([tot["qxr0"], tot["qxr1"], tot["qxr2"], tot["r0"], tot["r1"], tot["r2"]])
     return Hm, g
+
+
+def _matmul3(A, B):
+    """(..., 3, 3) @ (..., 3, 3) as broadcast products and a sum (fuses with its neighbours; a batched
+    dot_general is a separate, much slower library call on CPU for such small matrices)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
+def _rotate_left(omega, R):
+    """exp([omega]_x) R (Rodrigues, elementwise; same formula and small-angle series as
+    :func:`rotvec_to_rotmat`)."""
+    th2 = jnp.sum(omega * omega, axis=-1)
+    small = th2 < 1e-8
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    KR = _matmul3(skew(omega), R)
+    return R + a[..., None, None] * KR + b[..., None, None] * _matmul3(skew(omega), KR)
+
+
+def _solve_spd(A, b):
+    """Solve A x = b for a symmetric positive definite (n, n) A by an unrolled LDL^T factorisation
+    (elementwise ops on the batch; under vmap on CPU ~2x cheaper than ``jnp.linalg.solve``'s LAPACK calls).
+    A matrix that is not positive definite gives non-finite or meaningless values (callers check)."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    d = [None] * n
+    for j in range(n):
+        d[j] = A[..., j, j] - sum((L[j][k] * L[j][k] * d[k] for k in range(j)), jnp.zeros_like(A[..., j, j]))
+        for i in range(j + 1, n):
+            acc = A[..., i, j] - sum((L[i][k] * L[j][k] * d[k] for k in range(j)), jnp.zeros_like(A[..., i, j]))
+            L[i][j] = acc / d[j]
+    y = [None] * n
+    for i in range(n):  # L y = b
+        y[i] = b[..., i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(b[..., i]))
+    x = [None] * n
+    for i in reversed(range(n)):  # D L^T x = y
+        x[i] = y[i] / d[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros_like(b[..., i]))
+    return jnp.stack(x, axis=-1)
 
 
 def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, cost: str = "pixel"):
@@ -283,12 +356,7 @@ def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, co
     def body(_, carry):
         R, t, lam, cst = carry
         Hm, g = normal(R, t)
-        A = Hm + lam * jnp.diag(jnp.diag(Hm)) + 1e-9 * jnp.trace(Hm) * jnp.eye(6, dtype=dtype)
-        delta = -jnp.linalg.solve(A, g)
-        ok = jnp.all(jnp.isfinite(delta))
-        delta = jnp.where(ok, delta, 0.0)
-        R2 = jnp.matmul(rotvec_to_rotmat(delta[:3]), R, precision=_HI)
-        t2 = t + delta[3:]
+        R2, t2, ok = _lm_step(R, t, Hm, g, lam)
         cost2 = cost_fn(R2, t2)
         better = ok & (cost2 < cst)
         R, t = jnp.where(better, R2, R), jnp.where(better, t2, t)
@@ -296,6 +364,61 @@ def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, co
         return R, t, lam, jnp.where(better, cost2, cst)
 
     init = (R0, t0, jnp.asarray(damping, dtype), cost_fn(R0, t0))
-    R, t, _, _ = jax.lax.fori_loop(0, steps, body, init)
+    carry = init
+    for i in range(steps):  # unrolled: a handful of steps, XLA fuses across them
+        carry = body(i, carry)
+    R, t, _, _ = carry
     ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     return jnp.where(ok, R, R0), jnp.where(ok, t, t0), ok
+
+
+def _lm_step(R, t, Hm, g, lam):
+    """Damped Gauss-Newton step (H + lam diag(H)) delta = -g -> candidate pose and finiteness flag."""
+    dtype = t.dtype
+    A = Hm + lam * jnp.diag(jnp.diag(Hm)) + 1e-9 * jnp.trace(Hm) * jnp.eye(6, dtype=dtype)
+    delta = -_solve_spd(A, g)
+    ok = jnp.all(jnp.isfinite(delta))
+    delta = jnp.where(ok, delta, 0.0)
+    return _rotate_left(delta[:3], R), t + delta[3:], ok
+
+
+def refine_inliers_gn(R, t, x, m, valid, thr_norm, f, rounds: int = 3, steps: int = 2, min_keep: float = 0.5,
+                      damping: float = 1e-3):
+    """``rounds`` x (:func:`refine_pose_gn` with the pixel cost on the current inliers, then re-selection of
+    the inliers), the loop of :func:`monst3r_jax.geometry.pnp.pnp_ransac` with its default solver.
+
+    Same arithmetic as calling refine_pose_gn and inlier_mask in turn, in fewer passes over the points: the
+    normal equations, the cost and the inlier count of a pose come from one fused pass
+    (:func:`_pixel_system`), and the system at the re-selected inliers is reused by the next round.
+    A round is kept when its fit is finite, the round started with >= 6 inliers and it keeps at least
+    ``min_keep`` of them. x (3, K), m (2, K), valid (K,) bool. Returns (R, t, mask (K,) bool, count ()).
+    """
+    dtype = t.dtype
+    Hm, g, cst, w, cnt = _pixel_system(R, t, x, m, None, f, valid, thr_norm)
+    for r in range(rounds):
+        wf = w.astype(dtype)
+        Rc, tc, Hc, gc, cc, lam = R, t, Hm, g, cst, jnp.asarray(damping, dtype)
+        for k in range(steps):
+            R2, t2, ok = _lm_step(Rc, tc, Hc, gc, lam)
+            if k < steps - 1:  # the system at the candidate serves the next step if it is accepted
+                H2, g2, c2, _, _ = _pixel_system(R2, t2, x, m, wf, f)
+            else:
+                c2 = _cost(R2, t2, x, m, wf, f)
+            better = ok & (c2 < cc)
+            Rc, tc, cc = jnp.where(better, R2, Rc), jnp.where(better, t2, tc), jnp.where(better, c2, cc)
+            if k < steps - 1:
+                Hc, gc = jnp.where(better, H2, Hc), jnp.where(better, g2, gc)
+            lam = jnp.where(better, lam / 3.0, lam * 4.0)
+        okf = jnp.all(jnp.isfinite(Rc)) & jnp.all(jnp.isfinite(tc))
+        Rc, tc = jnp.where(okf, Rc, R), jnp.where(okf, tc, t)
+        if r < rounds - 1:  # re-selection + the next round's system in one pass
+            Hn, gn, cn, wn, cntn = _pixel_system(Rc, tc, x, m, None, f, valid, thr_norm)
+        else:
+            wn = inlier_mask(Rc, tc, x, m, valid, thr_norm)
+            cntn = jnp.sum(wn, dtype=jnp.int32)
+        take = okf & (cnt >= 6) & (cntn >= min_keep * cnt)
+        R, t = jnp.where(take, Rc, R), jnp.where(take, tc, t)
+        w, cnt = jnp.where(take, wn, w), jnp.where(take, cntn, cnt)
+        if r < rounds - 1:
+            Hm, g, cst = jnp.where(take, Hn, Hm), jnp.where(take, gn, g), jnp.where(take, cn, cst)
+    return R, t, w, cnt

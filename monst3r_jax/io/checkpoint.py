@@ -16,14 +16,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
-import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from monst3r_jax.atomic import atomic_dir
 from monst3r_jax.config import ModelConfig
 from monst3r_jax.io import hf
 from monst3r_jax.io.model_kwargs import config_from_checkpoint, parse_constructor_string
@@ -232,27 +230,17 @@ def save_model(path: str | os.PathLike, model: Any, params: Any, overwrite: bool
     for name, leaf in _flatten(arrays).items():
         if leaf.dtype.kind not in "fiub" and leaf.dtype.name != "bfloat16":
             raise CheckpointError(f"save_model: params leaf '{name}' has unsupported dtype {leaf.dtype}")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-    os.chmod(tmp, 0o755)  # mkdtemp makes it private; the result is an ordinary folder
     ckptr = ocp.StandardCheckpointer()
-    try:
-        (tmp / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1) + "\n", encoding="utf-8")
-        ckptr.save(tmp / PARAMS_DIR, arrays)
-        ckptr.wait_until_finished()
-        if dest.exists():  # empty, or overwrite=True: move the old one aside, then swap in
-            old = dest.parent / f".{dest.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(dest, old)
-            os.replace(tmp, dest)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, dest)
-    except BaseException:
-        try:  # let orbax's background writers finish before removing their folder
-            ckptr.close()
-        except Exception:  # noqa: BLE001 - the original error is the one to report
-            pass
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with atomic_dir(dest) as tmp:
+        try:
+            (tmp / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1) + "\n", encoding="utf-8")
+            ckptr.save(tmp / PARAMS_DIR, arrays)
+            ckptr.wait_until_finished()
+        except BaseException:
+            try:  # let orbax's background writers finish before atomic_dir removes their folder
+                ckptr.close()
+            except Exception:  # noqa: BLE001 - the original error is the one to report
+                pass
+            raise
     ckptr.close()
     return dest

@@ -145,3 +145,105 @@ def test_select_ranked_matches_cumsum_search():
         got = np.asarray(jax.jit(select_ranked)(ix, jnp.asarray(ranks)))
         np.testing.assert_array_equal(got, expect)
         assert mask[got].all()
+
+
+def test_solve_spd_and_rotate_left_match_float64_references():
+    """The unrolled LDL^T solve and the elementwise Rodrigues update used by the GN refiner, against float64
+    numpy / scipy references (float32 inputs, tolerances ~100x the float32 round-off of these sizes)."""
+    from monst3r_jax.geometry.pnp_refine import _rotate_left, _solve_spd
+
+    rng = np.random.default_rng(11)
+    J = rng.normal(size=(32, 40, 6)) * np.array([1, 10, 0.1, 1, 100, 1])  # badly scaled columns like H
+    A = np.einsum("bki,bkj->bij", J, J) + 1e-3 * np.eye(6)
+    b = rng.normal(size=(32, 6))
+    x = np.asarray(jax.jit(_solve_spd)(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32)), np.float64)
+    x_ref = np.linalg.solve(A, b[..., None])[..., 0]
+    res = np.einsum("bij,bj->bi", A, x) - b  # backward error, relative to |A| |x|
+    scale = np.abs(A).max((1, 2)) * np.abs(x_ref).max(1)
+    assert np.all(np.abs(res).max(1) < 1e-4 * scale)
+    # an indefinite or zero matrix gives a non-finite or finite-garbage answer, never an exception
+    assert np.asarray(jax.jit(_solve_spd)(jnp.zeros((6, 6)), jnp.ones(6))).shape == (6,)
+
+    om = rng.normal(size=(64, 3)) * np.logspace(-6, 0.5, 64)[:, None]  # through the small-angle series
+    R0 = Rotation.random(64, random_state=3).as_matrix()
+    R = np.asarray(jax.jit(_rotate_left)(jnp.asarray(om, jnp.float32), jnp.asarray(R0, jnp.float32)))
+    R_ref = Rotation.from_rotvec(om).as_matrix() @ R0
+    np.testing.assert_allclose(R, R_ref, atol=2e-6)
+
+
+def test_pixel_system_matches_separate_passes():
+    """One fused pass = _normal_equations + _cost (+ inlier_mask for the inlier-weighted form)."""
+    from monst3r_jax.geometry.pnp_refine import _cost, _normal_equations, _pixel_system, inlier_mask
+
+    rng = np.random.default_rng(2)
+    K, f = 512, 300.0
+    R0 = Rotation.from_rotvec(rng.normal(size=3) * 0.3).as_matrix()
+    t0 = np.array([0.1, -0.2, 3.0])
+    x = rng.normal(size=(3, K))
+    c = R0 @ x + t0[:, None]
+    m = c[:2] / c[2:] + rng.normal(scale=3.0 / f, size=(2, K))
+    x[:, :5] = R0.T @ (np.array([[0.5], [-0.3], [-1.0]]) - t0[:, None])  # 5 points behind the camera
+    valid = rng.random(K) < 0.9
+    args = [jnp.asarray(a, jnp.float32) for a in (R0, t0, x, m)]
+    thr = 5.0 / f
+    w = jnp.asarray(valid, jnp.float32)
+    H, g, cst, _, _ = jax.jit(lambda *a: _pixel_system(*a, w, f))(*args)
+    H_ref, g_ref = _normal_equations(*args, w, f)
+    tol = dict(rtol=1e-5, atol=1e-5 * float(jnp.abs(H_ref).max()))
+    np.testing.assert_allclose(np.asarray(H), np.asarray(H_ref), **tol)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-5, atol=1e-5 * float(jnp.abs(g_ref).max()))
+    np.testing.assert_allclose(float(cst), float(_cost(*args, w, f)), rtol=1e-5)
+    # the cost of points in front (above: dominated by the 5 behind, which _cost divides by _MIN_DEPTH)
+    wf = w.at[:5].set(0.0)
+    cst_f = jax.jit(lambda *a: _pixel_system(*a, wf, f)[2])(*args)
+    np.testing.assert_allclose(float(cst_f), float(_cost(*args, wf, f)), rtol=1e-5)
+    H2, g2, cst2, mask, cnt = jax.jit(lambda *a: _pixel_system(*a, None, f, jnp.asarray(valid), thr))(*args)
+    mask_ref = inlier_mask(*args, jnp.asarray(valid), thr)
+    np.testing.assert_array_equal(np.asarray(mask), np.asarray(mask_ref))
+    assert int(cnt) == int(mask_ref.sum()) and 0 < int(cnt) < K
+    wm = mask_ref.astype(jnp.float32)
+    np.testing.assert_allclose(np.asarray(H2), np.asarray(_normal_equations(*args, wm, f)[0]), **tol)
+    np.testing.assert_allclose(float(cst2), float(_cost(*args, wm, f)), rtol=1e-5)
+
+
+def test_refine_inliers_gn_matches_reference_loop():
+    """The fused refinement loop of pnp_ransac = refine_pose_gn on the inliers + re-selection, round by
+    round (the former code path), on rough starts with outliers."""
+    from monst3r_jax.geometry.pnp_refine import inlier_mask, refine_inliers_gn
+
+    def reference(R, t, x, m, valid, thr, f, rounds=3, steps=2, keep=0.5):
+        w = inlier_mask(R, t, x, m, valid, thr)
+        cnt = jnp.sum(w, dtype=jnp.int32)
+        for _ in range(rounds):
+            R2, t2, ok2 = refine_pose_gn(R, t, x, m, w.astype(jnp.float32), f, steps=steps)
+            w2 = inlier_mask(R2, t2, x, m, valid, thr)
+            cnt2 = jnp.sum(w2, dtype=jnp.int32)
+            take = ok2 & (cnt >= 6) & (cnt2 >= keep * cnt)
+            R, t = jnp.where(take, R2, R), jnp.where(take, t2, t)
+            w, cnt = jnp.where(take, w2, w), jnp.where(take, cnt2, cnt)
+        return R, t, w, cnt
+
+    rng = np.random.default_rng(4)
+    B, K, f = 24, 1024, 250.0
+    R_true = Rotation.random(B, random_state=4).as_matrix()
+    t_true = np.concatenate([rng.normal(size=(B, 2)) * 0.3, rng.uniform(3, 6, (B, 1))], 1)
+    x = rng.normal(size=(B, 3, K))
+    c = np.einsum("bij,bjk->bik", R_true, x) + t_true[..., None]
+    m = c[:, :2] / c[:, 2:] + rng.normal(scale=1.0 / f, size=(B, 2, K))
+    out = rng.random((B, K)) < 0.3
+    m = np.where(out[:, None], rng.uniform(-0.6, 0.6, (B, 2, K)), m)
+    R0 = Rotation.from_rotvec(rng.normal(size=(B, 3)) * 0.02).as_matrix() @ R_true
+    t0 = t_true + rng.normal(size=(B, 3)) * 0.05
+    valid = rng.random((B, K)) < 0.95
+    args = [jnp.asarray(a, jnp.float32) for a in (R0, t0, x, m)] + [jnp.asarray(valid)]
+    thr = 5.0 / f
+    got = jax.jit(jax.vmap(lambda *a: refine_inliers_gn(*a, thr, f)))(*args)
+    ref = jax.jit(jax.vmap(lambda *a: reference(*a, thr, f)))(*args)
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(ref[0]), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(got[1]), np.asarray(ref[1]), atol=2e-5 * 6)
+    # float32 round-off of two summation orders may flip a point sitting on the threshold
+    assert np.mean(np.asarray(got[2]) != np.asarray(ref[2])) < 1e-3
+    assert np.all(np.abs(np.asarray(got[3]) - np.asarray(ref[3])) <= 2)
+    # and the refit is a real improvement over the start (rotation error, float64)
+    err = lambda R: np.degrees(Rotation.from_matrix(np.einsum("bji,bjk->bik", R, R_true)).magnitude())  # noqa: E731
+    assert np.median(err(np.asarray(got[0], np.float64))) < 0.3 * np.median(err(R0))
