@@ -180,9 +180,11 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
                             init_conf=rec.init_conf.astype(np.float32), dynamic_masks=dyn,
                             pts3d=world.astype(np.float32))
 
-    def viewers(tmp):
+    def scene(tmp):
         if glb:
             write_glb(tmp / "scene.glb", rec, world[glb_keep], rec.images[glb_keep])
+
+    def html(tmp):
         if report:
             from monst3r_jax.report import write_report
 
@@ -190,9 +192,9 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
 
     with atomic_dir(out) as tmp:
         # independent files, written side by side (PNG/zlib encoding and the plots release the GIL): the
-        # room_orbit folder (24 frames at 144x256) took 3.8 s in sequence
-        with ThreadPoolExecutor(max_workers=4) as pool:
-            jobs = [pool.submit(job, tmp) for job in (viewers, npz, frames, small)]
+        # room_orbit folder (24 frames at 144x256) took 2.9-3.2 s in sequence, 2.3-2.7 s side by side
+        with ThreadPoolExecutor(max_workers=5) as pool:
+            jobs = [pool.submit(job, tmp) for job in (html, npz, scene, frames, small)]
         for job in jobs:
             job.result()  # re-raises the first failure; atomic_dir then removes the folder
     return out
