@@ -29,3 +29,16 @@ def shared_path(*parts: str) -> pathlib.Path:
 @pytest.fixture
 def shared():
     return shared_path
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module.
+
+    Every live XLA:CPU executable holds ~3 memory mappings (its JIT code and data); the whole suite compiles
+    enough programs to reach the kernel's vm.max_map_count (65530), after which XLA segfaulted inside the
+    compiler, late in the run (tests/train). Released programs give their mappings back."""
+    yield
+    import jax
+
+    jax.clear_caches()
