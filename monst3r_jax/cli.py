@@ -42,8 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     from monst3r_jax.jit import enable_compilation_cache
+    from monst3r_jax.utils import tune_malloc
 
     enable_compilation_cache()
+    tune_malloc()
     try:
         return int(args._run(args) or 0)
     except (UserError, FileNotFoundError, FileExistsError, ValueError) as e:

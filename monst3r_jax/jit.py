@@ -21,6 +21,7 @@ import functools
 import os
 
 import jax
+import jax.numpy as jnp
 
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_xnnpack": False}
 
@@ -51,6 +52,23 @@ def compiler_options() -> dict | None:
     if os.environ.get("MONST3R_JAX_DEFAULT_XLA", "") not in ("", "0"):
         return None
     return dict(CPU_OPTIONS) if jax.default_backend() == "cpu" else None
+
+
+def release_programs() -> None:
+    """Drop every compiled program JAX holds (``jax.clear_caches``), then hand the freed heap back to the OS
+    (`utils.release_memory`). Called by `global_align` between stages whose programs differ.
+
+    Why: a loaded XLA:CPU program stays resident while JAX's caches hold it, and it is large: the self-mask
+    stage's PairViewer program (830 fusions) keeps ~150-230 MB of kernels and compiler state, far more than
+    its 23 MB of buffers (room_orbit, 24 frames, 190 pairs). Without this the stages' programs stack on
+    the solver's peak. Deleting one function's cache is not enough (JAX's lowering and compilation caches
+    keep the executable), hence all caches: a later call compiles again, or loads from the persistent cache
+    (`enable_compilation_cache`). ``AlignConfig.release_programs=False`` keeps them, e.g. when the caller's
+    own jitted functions must stay warm."""
+    from monst3r_jax.utils import release_memory
+
+    jax.clear_caches()
+    release_memory()
 
 
 def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, **jit_kwargs):
@@ -115,8 +133,6 @@ def materialize(tree, live):
     """
     if jax.default_backend() != "cpu":
         return jax.lax.optimization_barrier(tree)
-    import jax.numpy as jnp
-
     leaves, tdef = jax.tree_util.tree_flatten(tree)
     out = jax.lax.cond(live, lambda xs: list(xs), lambda xs: [jnp.zeros_like(x) for x in xs], leaves)
     return jax.tree_util.tree_unflatten(tdef, out)

@@ -46,6 +46,23 @@ def to_device_shared(a):
     return jax.device_put(aligned(a), may_alias=True)
 
 
+def tune_malloc(mmap_threshold: int = 1 << 20) -> bool:
+    """Fix glibc's mmap threshold (``mallopt(M_MMAP_THRESHOLD)``) for this process; True if applied.
+
+    Why: by default glibc raises the threshold up to 32 MB each time a large block is freed, so the
+    pipeline's many 1-30 MB temporaries (XLA:CPU buffers, per-chunk numpy arrays) then come from the heap
+    arenas, where fragmentation keeps them resident after they are freed. A fixed 1 MB threshold gives each
+    such block its own mapping, returned to the OS on free: room_orbit's self-mask stage left 110 MB resident
+    before, 48 MB with it, at no measurable cost in time. Called by the CLI (process-wide setting); a
+    library user may call it once at start-up. No-op where glibc is not available."""
+    import ctypes
+
+    try:
+        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, int(mmap_threshold)))  # -3 = M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
 def release_memory() -> None:
     """Return freed heap pages to the OS (glibc ``malloc_trim``) between pipeline stages.
 

@@ -67,3 +67,19 @@ def test_materialize_passes_values_through_and_survives_compilation():
     np.testing.assert_allclose(np.asarray(out, np.float64), ref, rtol=1e-5, atol=1e-5)
     # the point of materialize: the conditional (its buffer boundary) is still in the optimised program
     assert "conditional(" in jax.jit(f).lower(x, idx).compile().as_text()
+
+
+def test_release_programs_drops_compiled_programs_and_recompiles_the_same():
+    from monst3r_jax.jit import release_programs
+    from monst3r_jax.utils import tune_malloc
+
+    f = jax.jit(lambda x: jnp.sin(x) * 2.0)
+    x = jnp.arange(5.0)
+    a = np.asarray(f(x))
+    assert f._cache_size() == 1
+    release_programs()
+    assert f._cache_size() == 0  # dropped (jax.clear_caches), so its executable can be freed
+    np.testing.assert_array_equal(np.asarray(f(x)), a)  # compiled again, same program
+    assert f._cache_size() == 1
+    # glibc (the CI machine): mallopt accepts the fixed mmap threshold
+    assert tune_malloc() is True

@@ -23,9 +23,10 @@ import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.mst import image_confidence, mst_init
-from monst3r_jax.align.objective import loss_report, make_align_data, objective
+from monst3r_jax.align.objective import flow_enabled, loss_report, make_align_data, objective
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.params import cam_to_world, depths, focal_values, intrinsics
+from monst3r_jax.jit import release_programs as _release_programs
 from monst3r_jax.outputs import unproject_to_world
 from monst3r_jax.utils import release_memory
 
@@ -47,6 +48,20 @@ class AlignResult:
     init_dynamic_masks: np.ndarray | None = None  # (N, H, W) bool masks used by the solve (before the global update)
 
 
+def _release(cfg: AlignConfig) -> None:
+    """Between stages: drop the compiled programs (``cfg.release_programs``) and trim the heap."""
+    if cfg.release_programs:
+        _release_programs()
+    else:
+        release_memory()
+
+
+def _flow_array(f) -> np.ndarray:
+    """A backend's flows as float32, or float16 as they come (DISFlow's exact rounded values, half the memory)."""
+    f = np.asarray(f)
+    return f if f.dtype in (np.float16, np.float32) else f.astype(np.float32)
+
+
 def compute_dynamic_masks(pairs: PairsData, cfg: AlignConfig, normalise: str = "minmax", pnp: str = "jax"):
     """Self dynamic masks from the pairs (PIPELINE §5.6): PairViewer per symmetric pair, ego vs optical flow."""
     from monst3r_jax.geometry.motion import motion_masks_from_pairs
@@ -65,34 +80,43 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
 
     Returns ``(pairs with flows, (N, H, W) bool masks, whether they are self masks)``; adds stage times to
     ``timings``."""
-    t = time.perf_counter()
     use_flow = cfg.flow_loss_weight > 0
+    self_masks = dynamic_masks is None and pairs.dynamic_masks is None and use_flow
+    geometry = None
+    if self_masks and not parity:
+        from monst3r_jax.align.masks import SELF_MASK_CONFIG, pair_geometries, robust_self_masks
+
+        mask_cfg = dataclasses.replace(SELF_MASK_CONFIG, chunk=min(cfg.chunk_size, SELF_MASK_CONFIG.chunk))
+        if pairs.flow_ij is None:
+            # the PairViewer half first and its programs dropped: its large program (~150 MB loaded) then
+            # never shares memory with the flows
+            t = time.perf_counter()
+            geometry = pair_geometries(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
+                                       mask_cfg.chunk, min_conf_thr=cfg.min_conf_thr)
+            timings["dynamic_masks"] = time.perf_counter() - t
+            _release(cfg)
+    t = time.perf_counter()
     if use_flow and pairs.flow_ij is None:
         from monst3r_jax.flow import DISFlow
 
         backend = flow_backend or DISFlow(progress=progress)
         fij, fji = backend(pairs.images, pairs.edges)
-        pairs = dataclasses.replace(pairs, flow_ij=np.asarray(fij, np.float32), flow_ji=np.asarray(fji, np.float32))
+        pairs = dataclasses.replace(pairs, flow_ij=_flow_array(fij), flow_ji=_flow_array(fji))
         timings["flow"] = time.perf_counter() - t
         release_memory()
         t = time.perf_counter()
-    self_masks = False
     if dynamic_masks is None:
         if pairs.dynamic_masks is not None:
             dynamic_masks = pairs.dynamic_masks
-        elif use_flow:
-            self_masks = True
+        elif self_masks:
             if parity:  # the official min-max maps with OpenCV's PnP (the JAX RANSAC samples differently)
                 dynamic_masks = compute_dynamic_masks(pairs, cfg, normalise="minmax", pnp="cv2")
             else:
-                from monst3r_jax.align.masks import SELF_MASK_CONFIG, robust_self_masks
-
                 dynamic_masks = robust_self_masks(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
-                                                  pairs.flow_ij, pairs.flow_ji, pairs.n_frames,
-                                                  dataclasses.replace(SELF_MASK_CONFIG, chunk=cfg.chunk_size),
-                                                  min_conf_thr=cfg.min_conf_thr)
-            timings["dynamic_masks"] = time.perf_counter() - t
-            release_memory()
+                                                  pairs.flow_ij, pairs.flow_ji, pairs.n_frames, mask_cfg,
+                                                  min_conf_thr=cfg.min_conf_thr, geometry=geometry)
+            timings["dynamic_masks"] = timings.get("dynamic_masks", 0.0) + time.perf_counter() - t
+            _release(cfg)  # the PairViewer / PnP / mask programs are not used again
         else:
             dynamic_masks = np.zeros((pairs.n_frames, *pairs.hw), bool)
     return pairs, np.asarray(dynamic_masks, bool), self_masks
@@ -127,7 +151,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     init = mst_init(pairs, cfg, parity=parity)
     params0 = init.params
     timings["init"] = time.perf_counter() - t
-    release_memory()
+    _release(cfg)
     t = time.perf_counter()
     data = make_align_data(pairs, cfg, dynamic_masks=dynamic_masks)
 
@@ -144,18 +168,30 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     params, hist = solve(params0, data)
     jax.block_until_ready(params)
     timings["solve"] = time.perf_counter() - t
-    release_memory()
     init_masks = dynamic_masks
     if self_masks and update_masks and not parity:
+        # the solver's programs are dropped here only if the re-solve can reload them from the persistent
+        # cache (~1.5 s on room_orbit; compiling them again would take ~10 s): the mask update's own programs
+        # would otherwise stack on them (room_orbit: 878 vs 790 MB peak)
+        if jax.config.jax_compilation_cache_dir:
+            _release(cfg)
+        else:
+            release_memory()
+        t = time.perf_counter()
         dynamic_masks = _global_mask_update(params, pairs, cfg, init_masks)
-        timings["mask_update"] = time.perf_counter() - t - timings["solve"]
+        timings["mask_update"] = time.perf_counter() - t
         if resolve_masks:
+            _release(cfg)
             t = time.perf_counter()
             data = data._replace(static=jnp.asarray(~dynamic_masks))  # only the static mask changes
             params, hist = solve(params, data)
             jax.block_until_ready(params)
             timings["resolve"] = time.perf_counter() - t
-    total, terms = objective(params, data, cfg, epoch=cfg.niter)
+    _release(cfg)  # the solver's programs are not needed for the outputs
+    if solver == "lm" and hist.get("with_flow") == flow_enabled(data, cfg):
+        total, terms = hist["final_objective"], hist["final_terms"]  # evaluated by the solver at these params
+    else:
+        total, terms = objective(params, data, cfg, epoch=cfg.niter)
     c2w = np.asarray(cam_to_world(params), np.float64)
     k = np.asarray(intrinsics(params), np.float64)
     if k.shape[0] != pairs.n_frames:
@@ -171,6 +207,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
         t = time.perf_counter()
         conf = clean_pointcloud(im_conf, k, c2w, d, pts3d)
         timings["clean"] = time.perf_counter() - t
+    _release(cfg)  # the caller writes outputs next; this call's programs and temporaries are not needed
     return AlignResult(c2w=c2w, focals=f, intrinsics=k, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d,
                        conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(cam_to_world(params0)),
                        losses=loss_report(total, terms),
@@ -185,4 +222,5 @@ def _global_mask_update(params, pairs: PairsData, cfg: AlignConfig, init_masks):
     if k.shape[0] != pairs.n_frames:
         k = np.broadcast_to(k, (pairs.n_frames, 3, 3))
     return update_masks_global(np.asarray(cam_to_world(params)), k, np.asarray(depths(params)), pairs.flow_ij,
-                               pairs.flow_ji, pairs.edges, init_masks, GlobalMaskConfig(chunk=cfg.chunk_size)).masks
+                               pairs.flow_ji, pairs.edges, init_masks,
+                               GlobalMaskConfig(chunk=min(cfg.chunk_size, GlobalMaskConfig.chunk))).masks

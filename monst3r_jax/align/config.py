@@ -34,6 +34,7 @@ class AlignConfig:
     min_conf_thr: float = 3.0  # MST PnP mask (im_conf > thr)
     # --- memory ---
     chunk_size: int = 8  # edges per chunk inside the objective (bounds (E,H,W,.) intermediates)
+    release_programs: bool = True  # jax.clear_caches() between stages (jit.release_programs: ~150-250 MB each)
     # --- window-wise mode (long videos, align/window.py; official demo defaults) ---
     window_wise: bool = False
     window_size: int = 100

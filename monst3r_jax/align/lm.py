@@ -89,18 +89,19 @@ class LMConfig:
 
 @tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU)
 def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
-    """(objective with the held gate, official objective, flow_i + flow_j, kept flow elements (2,)).
+    """(objective with the held gate, official objective, flow_i + flow_j, kept flow elements (2,), terms).
 
     The kept counts are the flow normalisers at ``params``: `_step` linearises there with them (they are a
-    by-product of the objective, so the step does not run its own pass over the flows)."""
+    by-product of the objective, so the step does not run its own pass over the flows). ``terms``: the
+    objective's terms (`objective.objective`), returned so the caller need not evaluate it once more."""
     total, terms = objective(params, data, cfg, epoch=cfg.flow_start_iter if with_flow else 0)
     base = terms["align_i"] + terms["align_j"] + cfg.temporal_smoothing_weight * terms["temporal"]
     kept = jnp.stack([terms["flow_kept_i"], terms["flow_kept_j"]])
     if not with_flow:
-        return base, total, jnp.zeros_like(total), kept
+        return base, total, jnp.zeros_like(total), kept, terms
     flow = terms["flow_i"] + terms["flow_j"]
     held = base + jnp.where(gated, 0.0, cfg.flow_loss_weight * flow)
-    return held, total, flow, kept
+    return held, total, flow, kept, terms
 
 
 @tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"), extra_cpu_options=_LM_CPU)
@@ -135,7 +136,8 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
 
     info: per iteration (numpy arrays) objective (held-gate value after the iteration), objective_official,
     damping (lam used), accepted, rho, step_cam (||dc||), step_depth (max |dl|), pred (model decrease),
-    time (s since start); plus 'init_objective', 'fixed_frame', 'with_flow', 'n_cams'.
+    time (s since start); plus 'init_objective', 'fixed_frame', 'with_flow', 'n_cams', and 'final_objective' /
+    'final_terms' (the official objective and its terms at the returned parameters, as floats).
     """
     if params.focals.shape[0] != 1:
         raise NotImplementedError("solve_lm: only a shared focal (AlignConfig.shared_focal=True) is supported")
@@ -174,14 +176,14 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     eps = jnp.asarray(lm.eps, dt)
 
     def evaluate(p, gated):
-        h, o, fv, kept = _evaluate(p, data, cfg, with_flow, gated)
-        return float(h), float(o), float(fv), kept
+        h, o, fv, kept, terms = _evaluate(p, data, cfg, with_flow, gated)
+        return float(h), float(o), float(fv), kept, terms
 
     gated = False
-    cur, off, fv, kept = evaluate(params, gated)
+    cur, off, fv, kept, terms = evaluate(params, gated)  # terms: the objective's terms at params
     if with_flow and cfg.flow_loss_thre > 0 and fv > cfg.flow_loss_thre:
         gated = True
-        cur, off, _, _ = evaluate(params, gated)
+        cur, off, _, _, terms = evaluate(params, gated)
     init = cur
     lam, nu, rejects = lm.lam0, 2.0, 0
     hist = {k: [] for k in ("objective", "objective_official", "damping", "accepted", "rho", "step_cam",
@@ -190,21 +192,21 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     for it in range(max_iters):
         trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed_arrays, eps,
                                        jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels)
-        new, new_off, new_fv, new_kept = evaluate(trial, gated)
+        new, new_off, new_fv, new_kept, new_terms = evaluate(trial, gated)
         pred = float(pred)
         rho = (cur - new) / pred if pred > 0 else -1.0
         ok = bool(np.isfinite(new) and new < cur and np.isfinite(rho))
         hist["damping"].append(lam)
         if ok:
             rel = (cur - new) / max(abs(cur), 1e-30)
-            params, cur, off, kept = trial, new, new_off, new_kept
+            params, cur, off, kept, terms = trial, new, new_off, new_kept, new_terms
             lam = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu, rejects = 2.0, 0
             if with_flow and cfg.flow_loss_thre > 0:
                 g_new = new_fv > cfg.flow_loss_thre
                 if g_new != gated:
                     gated = g_new
-                    cur, off, _, _ = evaluate(params, gated)
+                    cur, off, _, _, terms = evaluate(params, gated)
         else:
             lam, nu, rejects = lam * nu, nu * 2.0, rejects + 1
         for k, v in (("objective", cur), ("objective_official", off), ("accepted", ok), ("rho", rho),
@@ -220,5 +222,6 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
             break
     info = {k: np.asarray(v) for k, v in hist.items()}
     info.update(init_objective=init, fixed_frame=fixed if not frozen.any() else None,
-                frozen_frames=np.flatnonzero(frozen), with_flow=with_flow, n_cams=6 * n + 1 + 7 * e)
+                frozen_frames=np.flatnonzero(frozen), with_flow=with_flow, n_cams=6 * n + 1 + 7 * e,
+                final_objective=off, final_terms={k: float(v) for k, v in terms.items()})
     return params, info

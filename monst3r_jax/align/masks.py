@@ -49,6 +49,7 @@ from monst3r_jax.geometry.egoflow import HIGHEST, ego_flow
 from monst3r_jax.geometry.motion import flow_error_map
 
 __all__ = ["SELF_MASK_CONFIG", "GlobalMaskConfig", "GlobalMasks", "update_masks_global", "robust_self_masks",
+           "pair_geometries", "PairGeometry",
            "mask_iou", "directed_maps"]
 
 
@@ -64,7 +65,9 @@ class GlobalMaskConfig:
     vote: float = 0.5  # score threshold
     smooth: int = 5  # box filter size of the score (odd; 1 = none)
     open_iters: int = 2  # 3x3 binary opening of the thresholded global mask, this many erosions then dilations
-    chunk: int = 8  # edges per jitted chunk
+    # edges per jitted chunk: 4 lowers the stage's peak by ~40 MB vs 8 at the same speed (room_orbit; the
+    # result does not depend on it). `global_align` uses min(this, AlignConfig.chunk_size)
+    chunk: int = 4
 
     def __post_init__(self):
         if self.smooth < 1 or self.smooth % 2 == 0:
@@ -302,31 +305,68 @@ def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks,
     return GlobalMasks(masks=out, global_masks=glob, score=np.asarray(score), n_valid=np.asarray(den))
 
 
+class PairGeometry(NamedTuple):
+    """Each forward pair's own PairViewer estimate (index 0 = edge (i, j), 1 = its mirror (j, i)), numpy."""
+    depth_i: np.ndarray  # (P, H, W) z-depth of frame i_e
+    depth_j: np.ndarray  # (P, H, W) z-depth of frame j_e
+    K_i: np.ndarray  # (P, 3, 3)
+    K_j: np.ndarray  # (P, 3, 3)
+    c2w_i: np.ndarray  # (P, 4, 4) in the pair's world
+    c2w_j: np.ndarray  # (P, 4, 4)
+
+
+def pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, chunk: int = 8, pnp: str = "jax",
+                    min_conf_thr: float = 3.0) -> PairGeometry:
+    """The first half of :func:`robust_self_masks`, which needs no optical flow: PairViewer per forward edge.
+
+    pred*: (E, H, W[, 3]) in the symmetrised make_pairs layout (edge e + E/2 = reverse of e). Run it before the
+    flows are computed and drop its programs (`jit.release_programs`) before the vote, and the PairViewer's
+    large program never shares memory with the flows (`global_align` does)."""
+    from monst3r_jax.geometry.motion import check_symmetric_edges
+    from monst3r_jax.geometry.pair_viewer import pair_viewer
+
+    half = len(check_symmetric_edges(edges))
+    p1, c1, p2, c2 = (np.asarray(a) for a in (pred1_pts, pred1_conf, pred2_pts, pred2_conf))
+    if p1.shape[0] != 2 * half:
+        raise ValueError(f"pair_geometries: need {2 * half} predictions, got {p1.shape}")
+    parts = []
+    for s in range(0, half, chunk):
+        e = np.minimum(np.arange(s, s + chunk), half - 1)  # pad the last chunk so every chunk compiles once
+        pv = pair_viewer(*(np.stack([a[e], a[e + half]], axis=1) for a in (p1, c1, p2, c2)), pnp=pnp,
+                         min_conf_thr=min_conf_thr)
+        k = min(chunk, half - s)
+        parts.append([np.asarray(x)[:k] for x in (pv.depth[:, 0], pv.depth[:, 1], pv.K[:, 0], pv.K[:, 1],
+                                                  pv.c2w[:, 0], pv.c2w[:, 1])])
+    return PairGeometry(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+
+
 def robust_self_masks(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, flow_ij, flow_ji, n_frames: int,
-                      cfg: GlobalMaskConfig | None = None, pnp: str = "jax", min_conf_thr: float = 3.0) -> np.ndarray:
+                      cfg: GlobalMaskConfig | None = None, pnp: str = "jax", min_conf_thr: float = 3.0,
+                      geometry: PairGeometry | None = None) -> np.ndarray:
     """Robust initial masks S_t (default mode): the vote of :func:`update_masks_global` on each pair's own
     PairViewer poses and depths (PIPELINE §5.6 geometry) instead of the official min-max normalised average.
 
     pred*: (E, H, W[, 3]) in the symmetrised make_pairs layout; flows (E, 2, H, W). Returns (N, H, W) bool.
+    ``geometry``: :func:`pair_geometries` of the same predictions, if computed already.
     """
     from monst3r_jax.geometry.motion import check_symmetric_edges
-    from monst3r_jax.geometry.pair_viewer import pair_viewer
 
     cfg = cfg or SELF_MASK_CONFIG
     fwd = check_symmetric_edges(edges)
     half = len(fwd)
-    p1, c1, p2, c2 = (np.asarray(a) for a in (pred1_pts, pred1_conf, pred2_pts, pred2_conf))
-    E, H, W = p1.shape[:3]
+    E, H, W = np.shape(pred1_conf)
     fij, fji = np.asarray(flow_ij), np.asarray(flow_ji)
     if E != 2 * half or fij.shape != (E, 2, H, W) or fji.shape != (E, 2, H, W):
         raise ValueError(f"robust_self_masks: need {2 * half} predictions and flows ({2 * half}, 2, H, W); got "
-                         f"{p1.shape}, {fij.shape}, {fji.shape}")
+                         f"{np.shape(pred1_pts)}, {fij.shape}, {fji.shape}")
+    if geometry is None:
+        geometry = pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, cfg.chunk, pnp,
+                                   min_conf_thr)
+    if geometry.depth_i.shape != (half, H, W):
+        raise ValueError(f"robust_self_masks: geometry depths {geometry.depth_i.shape}, need ({half}, {H}, {W})")
     idx, use_i, use_j = directed_maps(fwd, n_frames, cfg.max_offset)
 
-    def geometry(e):
-        # (B, 2, ...): index 0 = edge (i, j), 1 = its mirror (j, i); the pair's world is one of the two cameras
-        pv = pair_viewer(*(np.stack([a[e], a[e + half]], axis=1) for a in (p1, c1, p2, c2)), pnp=pnp,
-                         min_conf_thr=min_conf_thr)
-        return pv.depth[:, 0], pv.depth[:, 1], pv.K[:, 0], pv.K[:, 1], pv.c2w[:, 0], pv.c2w[:, 1]
+    def geo(e):  # e indexes the forward edges (idx = arange(half) for this layout)
+        return tuple(jnp.asarray(a[e]) for a in geometry)
 
-    return _vote_masks(idx, use_i, use_j, fwd, fij[:half], fji[:half], geometry, (n_frames, H, W), None, cfg).masks
+    return _vote_masks(idx, use_i, use_j, fwd, fij[:half], fji[:half], geo, (n_frames, H, W), None, cfg).masks

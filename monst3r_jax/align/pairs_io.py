@@ -12,8 +12,8 @@ key                shape               dtype      meaning
 ``pts2``           (E, H, W, 3)        float32    view 2 points (frame j) in camera i   (pred2.pts3d_in_other_view)
 ``conf2``          (E, H, W)           float32    their raw confidence
 ``images``         (N, H, W, 3)        uint8      RGB frames; N = number of frames, edges cover 0..N-1
-``flow_ij``        (E, 2, H, W)        float32    optional: optical flow i -> j, channel 0 = dx (cols), 1 = dy
-``flow_ji``        (E, 2, H, W)        float32    optional: flow j -> i (both or neither)
+``flow_ij``        (E, 2, H, W)        float32/16 optional: optical flow i -> j, channel 0 = dx (cols), 1 = dy
+``flow_ji``        (E, 2, H, W)        float32/16 optional: flow j -> i (both or neither)
 ``dynamic_masks``  (N, H, W)           bool       optional: True = moving pixel (flow term ignores it)
 ``meta``           ()                  str        optional: free-form JSON text (graph name, source, ...)
 =================  ==================  =========  ============================================================
@@ -46,8 +46,8 @@ class PairsData:
     pts2: np.ndarray  # (E, H, W, 3) float32
     conf2: np.ndarray  # (E, H, W) float32
     images: np.ndarray  # (N, H, W, 3) uint8
-    flow_ij: np.ndarray | None = None  # (E, 2, H, W) float32
-    flow_ji: np.ndarray | None = None  # (E, 2, H, W) float32
+    flow_ij: np.ndarray | None = None  # (E, 2, H, W) float32 or float16
+    flow_ji: np.ndarray | None = None  # (E, 2, H, W) float32 or float16
     dynamic_masks: np.ndarray | None = None  # (N, H, W) bool
     meta: str = ""
 
@@ -109,7 +109,8 @@ class PairsData:
             if a is not None:
                 a = np.asarray(a)
                 shape_of(key, a, (ne, 2, h, w))
-                setattr(self, key, a.astype(np.float32, copy=False))
+                # float16 is kept (DIS flows are float16-exact; consumers compute in float32)
+                setattr(self, key, a if a.dtype in (np.float16, np.float32) else a.astype(np.float32))
         if self.dynamic_masks is not None:
             a = np.asarray(self.dynamic_masks)
             shape_of("dynamic_masks", a, (n, h, w))

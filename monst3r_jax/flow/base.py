@@ -4,7 +4,7 @@ A backend maps a clip and a list of directed edges to both flow directions::
 
     flow_ij, flow_ji = backend(images, edges)
     # images (N, H, W, 3) uint8 RGB; edges (E, 2) int (i, j)
-    # flow_ij[e] = flow from frame i_e to frame j_e, (E, 2, H, W) float32, channel 0 = dx (along W), 1 = dy
+    # flow_ij[e] = flow from frame i_e to frame j_e, (E, 2, H, W) float32 (or float16), channel 0 = dx (along W)
     # flow_ji[e] = flow from frame j_e to frame i_e
 
 Plugging in a learned flow model
@@ -38,7 +38,7 @@ __all__ = ["FlowBackend", "CallableFlow", "check_flow_inputs", "round_float16"]
 @runtime_checkable
 class FlowBackend(Protocol):
     def __call__(self, images: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """images (N, H, W, 3) uint8, edges (E, 2) -> (flow_ij, flow_ji), each (E, 2, H, W) float32."""
+        """images (N, H, W, 3) uint8, edges (E, 2) -> (flow_ij, flow_ji), each (E, 2, H, W) float32 or float16."""
         ...
 
 

@@ -1,7 +1,8 @@
 """OpenCV DIS optical flow backend (bench README §4 'Flow': the substitute the official bench run used).
 
 flow_ij[e] = DIS_medium(gray(img_i), gray(img_j)), gray = cv2.cvtColor(rgb, COLOR_RGB2GRAY); output
-(2, H, W) float32 with channel 0 = dx. ``float16=True`` (default) rounds to float16 like the bench.
+(2, H, W) float32 with channel 0 = dx. ``float16=True`` (default) rounds to float16 like the bench and returns
+float16 arrays (the same values at half the memory; consumers compute in float32).
 DIS is deterministic; each worker thread builds its own DIS instance (cv2 objects are not thread-safe).
 """
 
@@ -14,7 +15,8 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
-from monst3r_jax.flow.base import check_flow_inputs, round_float16
+from monst3r_jax.flow.base import check_flow_inputs
+from monst3r_jax.utils import aligned_empty
 
 __all__ = ["DISFlow", "dis_flow_pair"]
 
@@ -56,17 +58,22 @@ class DISFlow:
         used = np.unique(edges)
         gray = {int(n): _gray(images[n]) for n in used}
         E = len(edges)
-        tasks = [(int(a), int(b)) for a, b in edges] + [(int(b), int(a)) for a, b in edges]
-        out = np.empty((2 * E, 2, H, W), np.float32)
+        directed = np.concatenate([edges, edges[:, ::-1]])  # (2E, 2): flow_ij rows, then flow_ji rows
+        # each directed flow once: with the symmetrised make_pairs layout edge e + E/2 is (j_e, i_e), so the
+        # two outputs hold every flow twice and half the DIS calls would repeat
+        tasks, slot = np.unique(directed, axis=0, return_inverse=True)
+        slot = slot.reshape(-1)
+        dtype = np.float16 if self.float16 else np.float32
+        uniq = np.empty((len(tasks), 2, H, W), dtype)
 
         def work(k: int) -> None:
             a, b = tasks[k]
-            out[k] = dis_flow_pair(gray[a], gray[b], dis=self._dis())
+            uniq[k] = dis_flow_pair(gray[int(a)], gray[int(b)], dis=self._dis())  # rounds when float16
 
         with ThreadPoolExecutor(max_workers=self.num_workers) as ex:
-            it = ex.map(work, range(2 * E))
-            for _ in tqdm(it, total=2 * E, desc="DIS flow", disable=not self.progress, leave=False):
+            it = ex.map(work, range(len(tasks)))
+            for _ in tqdm(it, total=len(tasks), desc="DIS flow", disable=not self.progress, leave=False):
                 pass
-        if self.float16:
-            out = round_float16(out)
+        out = aligned_empty((2 * E, 2, H, W), dtype)  # shared with XLA without a copy (utils.aligned_empty)
+        np.take(uniq, slot, axis=0, out=out)
         return out[:E], out[E:]

@@ -39,9 +39,15 @@ def test_lm_converges_to_exact_solution_monotonically():
     acc = np.concatenate([[True], info["accepted"]])
     assert np.all(np.diff(obj)[info["accepted"]] < 0)
     assert acc.sum() >= 3
-    final = float(objective(p, data, CFG, epoch=CFG.flow_start_iter)[0])
+    final, terms = objective(p, data, CFG, epoch=CFG.flow_start_iter)
+    final = float(final)
     # the reported value is H5's objective (jit vs eager round-off at the float32 floor: atol)
     np.testing.assert_allclose(final, obj[-1], rtol=1e-5, atol=1e-7)
+    # the solver's terms at the returned parameters (global_align reports them instead of re-evaluating)
+    np.testing.assert_allclose(info["final_objective"], final, rtol=1e-5, atol=1e-7)
+    assert set(info["final_terms"]) == set(terms)
+    for k, v in terms.items():
+        np.testing.assert_allclose(info["final_terms"][k], float(v), rtol=1e-5, atol=1e-7, err_msg=k)
     # float32 floor: the exact solution itself evaluates to ~2e-7 (round-off in the residuals)
     exact_obj = float(objective(exact, data, CFG, epoch=CFG.flow_start_iter)[0])
     assert final < max(4 * exact_obj, 1e-6) and final < 1e-5 * start, (final, exact_obj, start)

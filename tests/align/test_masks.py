@@ -189,3 +189,28 @@ def test_masked_median_nonneg_equals_numpy_nanmedian():
             assert np.isnan(out)
         else:  # exact selection; the even-count mean is one float32 rounding
             np.testing.assert_allclose(out, ref, rtol=1e-7, atol=0)
+
+
+@pytest.mark.slow
+def test_self_masks_from_precomputed_geometry_equal_the_one_call_path():
+    """global_align runs `pair_geometries` before the flows exist and passes it to `robust_self_masks`: the
+    masks must be those of the one-call path, and the geometry that of `pair_viewer` (the bench pair (2, 5) of
+    room_orbit in both directions, its DIS flows)."""
+    from monst3r_jax.align.masks import pair_geometries, robust_self_masks
+    from monst3r_jax.geometry.pair_viewer import pair_viewer
+
+    fx = np.load(shared_path("bench", "functions.npz"))
+    p1, c1, p2, c2 = fx["pv_pred1_pts"], fx["pv_pred1_conf"], fx["pv_pred2_pts"], fx["pv_pred2_conf"]
+    edges = np.array([[0, 1], [1, 0]])
+    fij = np.concatenate([fx["pv_flow_ij"], fx["pv_flow_ji"]])
+    fji = np.concatenate([fx["pv_flow_ji"], fx["pv_flow_ij"]])
+    geo = pair_geometries(p1, c1, p2, c2, edges)
+    pv = pair_viewer(*(a[None] for a in (p1, c1, p2, c2)), pnp="jax")
+    np.testing.assert_array_equal(geo.depth_i, np.asarray(pv.depth[:, 0]))
+    np.testing.assert_array_equal(geo.c2w_j, np.asarray(pv.c2w[:, 1]))
+    one = robust_self_masks(p1, c1, p2, c2, edges, fij, fji, 2)
+    two = robust_self_masks(p1, c1, p2, c2, edges, fij, fji, 2, geometry=geo)
+    np.testing.assert_array_equal(one, two)
+    assert 0 < one.sum() < one.size  # something moves in this pair, not everything
+    with pytest.raises(ValueError, match="geometry depths"):
+        robust_self_masks(p1, c1, p2, c2, edges, fij, fji, 2, geometry=geo._replace(depth_i=geo.depth_i[:, :-1]))

@@ -22,10 +22,41 @@ def test_dis_matches_bench_flows_exactly(fx):
     backend = DISFlow(progress=False)
     assert isinstance(backend, FlowBackend)
     fij, fji = backend(_frames(), np.array([[0, 1]]))
-    assert fij.shape == (1, 2, 144, 256) and fij.dtype == np.float32
+    # float16 storage (the rounded values exactly, half the memory)
+    assert fij.shape == (1, 2, 144, 256) and fij.dtype == np.float16
     # same cv2, deterministic DIS, float16 rounding -> bit-exact
-    np.testing.assert_array_equal(fij, fx["pv_flow_ij"])
-    np.testing.assert_array_equal(fji, fx["pv_flow_ji"])
+    np.testing.assert_array_equal(fij.astype(np.float32), fx["pv_flow_ij"])
+    np.testing.assert_array_equal(fji.astype(np.float32), fx["pv_flow_ji"])
+    f32 = DISFlow(progress=False, float16=False)(_frames(), np.array([[0, 1]]))[0]
+    assert f32.dtype == np.float32
+    np.testing.assert_array_equal(f32.astype(np.float16), fij)
+
+
+def test_dis_symmetric_edges_each_flow_once():
+    # symmetrised edges (e + E/2 = reverse of e) and a repeated edge: each directed flow is computed once and
+    # copied; every output row must equal its own pair's DIS flow
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.integers(0, 255, size=(40, 56), dtype=np.uint8), (7, 7), 2)
+    imgs = np.stack([np.stack([np.roll(base, (k, 2 * k), axis=(0, 1))] * 3, -1) for k in range(3)])
+    edges = np.array([[0, 1], [1, 2], [0, 2], [1, 0], [2, 1], [2, 0], [0, 1]])
+    calls = []
+
+    class Counting(DISFlow):
+        def _dis(self):
+            d = super()._dis()
+            calls.append(1)
+            return d
+
+    fij, fji = Counting(progress=False, num_workers=1)(imgs, edges)
+    assert len(calls) == 6  # 6 distinct directed pairs among 14 outputs
+    grey = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in imgs]
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    for e, (i, j) in enumerate(edges):
+        want_ij = np.moveaxis(dis.calc(grey[i], grey[j], None), -1, 0).astype(np.float16)
+        want_ji = np.moveaxis(dis.calc(grey[j], grey[i], None), -1, 0).astype(np.float16)
+        np.testing.assert_array_equal(fij[e], want_ij)
+        np.testing.assert_array_equal(fji[e], want_ji)
+    assert fij.ctypes.data % 64 == 0  # XLA:CPU can alias it (utils.aligned_empty)
 
 
 def test_occlusion_mask_matches_official(fx):
