@@ -55,19 +55,36 @@ def compiler_options() -> dict | None:
 
 
 def release_programs() -> None:
-    """Drop every compiled program JAX holds (``jax.clear_caches``), then hand the freed heap back to the OS
+    """Drop the compiled programs JAX holds, keep its traced jaxprs, then hand the freed heap back to the OS
     (`utils.release_memory`). Called by `global_align` between stages whose programs differ.
 
     Why: a loaded XLA:CPU program stays resident while JAX's caches hold it, and it is large: the self-mask
-    stage's PairViewer program (830 fusions) keeps ~150-230 MB of kernels and compiler state, far more than
-    its 23 MB of buffers (room_orbit, 24 frames, 190 pairs). Without this the stages' programs stack on
-    the solver's peak. Deleting one function's cache is not enough (JAX's lowering and compilation caches
-    keep the executable), hence all caches: a later call compiles again, or loads from the persistent cache
-    (`enable_compilation_cache`). ``AlignConfig.release_programs=False`` keeps them, e.g. when the caller's
-    own jitted functions must stay warm."""
+    stage's PairViewer program (830 fusions) keeps ~150 MB of kernels and compiler state, far more than its
+    23 MB of buffers (room_orbit, 24 frames, 190 pairs); without this the stages' programs stack on the
+    solver's peak. Deleting one function's cache is not enough (JAX's compilation caches keep the
+    executable), so every cache is cleared (what ``jax.clear_caches`` does) except the jit tracing cache:
+    calling a released function again skips the tracing (~0.6 s of the LM's ~1.5 s reload on room_orbit)
+    and compiles, or loads from the persistent cache (`enable_compilation_cache`). That part uses JAX
+    internals; where they differ (another JAX version) this is ``jax.clear_caches()``.
+    ``AlignConfig.release_programs=False`` keeps everything, e.g. when the caller's own jitted functions
+    must stay warm."""
     from monst3r_jax.utils import release_memory
 
-    jax.clear_caches()
+    try:
+        from jax._src import pjit, util
+        from jax._src.lib import _jax
+
+        keep = pjit._infer_params_cached  # (function, abstract args) -> jaxpr: no executables in it
+        caches = [c for c in list(util._caches.keys()) if c is not keep]
+        clear_cpp = (pjit._cpp_pjit_cache_fun_only.clear, pjit._cpp_pjit_cache_explicit_attributes.clear,
+                     _jax.PjitFunctionCache.clear_all)
+    except (ImportError, AttributeError):
+        jax.clear_caches()
+    else:
+        for c in caches:
+            c.cache_clear()
+        for f in clear_cpp:
+            f()
     release_memory()
 
 
