@@ -170,18 +170,17 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     timings["solve"] = time.perf_counter() - t
     init_masks = dynamic_masks
     if self_masks and update_masks and not parity:
-        # the solver's programs are dropped here only if the re-solve can reload them from the persistent
-        # cache (~1.5 s on room_orbit; compiling them again would take ~10 s): the mask update's own programs
-        # would otherwise stack on them (room_orbit: 878 vs 790 MB peak)
-        if jax.config.jax_compilation_cache_dir:
-            _release(cfg)
-        else:
-            release_memory()
+        # the solver's programs are dropped around the mask update only if the re-solve can reload them from
+        # the persistent cache (~1 s on room_orbit; compiling them again takes ~10 s): the mask update's own
+        # programs would otherwise stack on them (room_orbit: 878 vs 790 MB peak)
+        reloadable = bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
+        between = _release if reloadable else (lambda cfg: release_memory())
+        between(cfg)
         t = time.perf_counter()
         dynamic_masks = _global_mask_update(params, pairs, cfg, init_masks)
         timings["mask_update"] = time.perf_counter() - t
         if resolve_masks:
-            _release(cfg)
+            between(cfg)
             t = time.perf_counter()
             data = data._replace(static=jnp.asarray(~dynamic_masks))  # only the static mask changes
             params, hist = solve(params, data)

@@ -46,6 +46,7 @@ import numpy as np
 from jax.scipy.ndimage import map_coordinates
 
 from monst3r_jax.geometry.egoflow import HIGHEST, ego_flow
+from monst3r_jax.geometry.median import masked_median_nonneg
 from monst3r_jax.geometry.motion import flow_error_map
 
 __all__ = ["SELF_MASK_CONFIG", "GlobalMaskConfig", "GlobalMasks", "update_masks_global", "robust_self_masks",
@@ -129,32 +130,6 @@ def directed_maps(edges, n_frames: int, max_offset: int):
 def _sample(img, x, y):
     """Bilinear sample of img (H, W) at float coords (H, W), edge-clamped."""
     return map_coordinates(img, [y, x], order=1, mode="nearest")
-
-
-def _kth_nonneg(bits, k):
-    """k-th smallest (0-based) of the int32 bit patterns ``bits`` of non-negative floats (NaN bits never count).
-
-    Non-negative IEEE floats order like their bit patterns, so 31 halvings of [0, bits(inf)] on the count
-    ``#(bits <= t)`` land exactly on the k-th value: 31 vectorised passes instead of a sort."""
-    def body(_, c):
-        lo, hi = c
-        mid = lo + (hi - lo) // 2
-        ok = jnp.sum(bits <= mid) >= k + 1
-        return jnp.where(ok, lo, mid + 1), jnp.where(ok, mid, hi)
-
-    lo, _ = jax.lax.fori_loop(0, 31, body, (jnp.int32(0), jnp.int32(0x7F800000)))
-    return jax.lax.bitcast_convert_type(lo, jnp.float32)
-
-
-def masked_median_nonneg(x, valid):
-    """``nanmedian(where(valid, x, nan))`` of non-negative float32 x (mean of the two middle values for an even
-    count, NaN when nothing is valid), exact, ~5x faster than the sort on XLA:CPU (per (144, 256) map)."""
-    x = x.astype(jnp.float32)
-    valid = valid & ~jnp.isnan(x)
-    bits = jax.lax.bitcast_convert_type(jnp.where(valid, jnp.abs(x), jnp.nan), jnp.int32)
-    n = jnp.sum(valid)
-    m = 0.5 * (_kth_nonneg(bits, (n - 1) // 2) + _kth_nonneg(bits, n // 2))
-    return jnp.where(n > 0, m, jnp.nan)
 
 
 def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConfig):

@@ -14,6 +14,7 @@ import math
 import jax.numpy as jnp
 
 from monst3r_jax.geometry.camera import pixel_grid
+from monst3r_jax.geometry.median import masked_median
 
 __all__ = ["estimate_focal_knowing_depth", "focal_base"]
 
@@ -25,11 +26,7 @@ def focal_base(H: int, W: int) -> float:
 
 def _nanmedian_lower(v):
     """torch.nanmedian along the last axis: lower median of the non-NaN values (NaN if none)."""
-    n = jnp.sum(~jnp.isnan(v), -1)
-    srt = jnp.sort(v, axis=-1)  # NaNs sort last
-    idx = jnp.maximum((n - 1) // 2, 0)
-    med = jnp.take_along_axis(srt, idx[..., None], -1)[..., 0]
-    return jnp.where(n > 0, med, jnp.nan)
+    return masked_median(v, ~jnp.isnan(v), mode="lower")
 
 
 def estimate_focal_knowing_depth(

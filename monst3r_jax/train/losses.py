@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from monst3r_jax.geometry.median import masked_median
+
 Array = jnp.ndarray
 
 
@@ -139,12 +141,7 @@ def masked_lower_median(x: Array, mask: Array) -> Array:
     x, mask: (B, N). Returns (B,); 0 where a row has no valid value (torch would give NaN, but such rows
     never reach the loss because they have no valid pixels).
     """
-    big = jnp.where(mask, x, jnp.inf)
-    srt = jnp.sort(big, axis=-1)
-    nnz = mask.sum(-1)
-    k = jnp.maximum((nnz - 1) // 2, 0)
-    med = jnp.take_along_axis(srt, k[:, None], axis=-1)[:, 0]
-    return jnp.where(nnz > 0, med, 0.0)
+    return masked_median(x, mask, mode="lower", empty=0.0)
 
 
 def _joint(a1: Array, a2: Array) -> Array:

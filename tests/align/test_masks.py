@@ -1,7 +1,5 @@
 """Dynamic masks from the global solution (align/masks.py): analytic two-camera constructions and one bench IoU."""
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import shared_path
@@ -169,26 +167,6 @@ def test_opening_matches_scipy():
                                             iterations=2, border_value=0) for x in m])
     np.testing.assert_array_equal(np.asarray(_opening(m, 2)), ref)
     np.testing.assert_array_equal(np.asarray(_opening(m, 0)), m)
-
-
-def test_masked_median_nonneg_equals_numpy_nanmedian():
-    from monst3r_jax.align.masks import masked_median_nonneg
-
-    rng = np.random.default_rng(3)
-    f = jax.jit(masked_median_nonneg)
-    for n_valid in (0, 1, 2, 7, 64, 5000):  # empty, odd and even counts
-        x = (rng.exponential(size=(72, 96)) ** 3).astype(np.float32)
-        x[0, :4] = [0.0, np.inf, np.nan, 1e-30]  # zero, inf, NaN (ignored like nanmedian), a denormal-range value
-        valid = np.zeros(x.size, bool)
-        valid[rng.choice(x.size, n_valid, replace=False)] = True
-        valid = valid.reshape(x.shape)
-        valid[0, :4] = n_valid > 0
-        ref = np.nanmedian(np.where(valid, x, np.nan).astype(np.float64)) if valid.any() else np.nan
-        out = float(f(jnp.asarray(x), jnp.asarray(valid)))
-        if np.isnan(ref):
-            assert np.isnan(out)
-        else:  # exact selection; the even-count mean is one float32 rounding
-            np.testing.assert_allclose(out, ref, rtol=1e-7, atol=0)
 
 
 @pytest.mark.slow

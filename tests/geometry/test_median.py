@@ -1,0 +1,51 @@
+"""geometry.median: both medians against numpy (float64) with numpy's and torch's conventions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from monst3r_jax.geometry.median import masked_median, masked_median_nonneg
+
+
+def _lower(v):  # torch.nanmedian: the lower middle value
+    v = np.sort(v)
+    return v[(len(v) - 1) // 2]
+
+
+def test_masked_median_nonneg_equals_numpy_nanmedian():
+    rng = np.random.default_rng(3)
+    f = jax.jit(masked_median_nonneg, static_argnames="mode")
+    for n_valid in (0, 1, 2, 7, 64, 5000):  # empty, odd and even counts
+        x = (rng.exponential(size=(72, 96)) ** 3).astype(np.float32)
+        x[0, :4] = [0.0, np.inf, np.nan, 1e-30]  # zero, inf, NaN (ignored like nanmedian), a denormal-range value
+        valid = np.zeros(x.size, bool)
+        valid[rng.choice(x.size, n_valid, replace=False)] = True
+        valid = valid.reshape(x.shape)
+        valid[0, :4] = n_valid > 0
+        sel = x[valid & ~np.isnan(x)].astype(np.float64)
+        for mode, ref in (("mean", np.median(sel) if sel.size else np.nan),
+                          ("lower", _lower(sel) if sel.size else np.nan)):
+            out = float(f(jnp.asarray(x), jnp.asarray(valid), mode=mode))
+            if np.isnan(ref):
+                assert np.isnan(out)
+            else:  # exact selection; the even-count mean is one float32 rounding
+                np.testing.assert_allclose(out, ref, rtol=1e-7, atol=0, err_msg=f"{mode} n={n_valid}")
+
+
+def test_masked_median_signed_rows_and_empty_value():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(6, 41)).astype(np.float32)
+    mask = rng.random((6, 41)) < 0.5
+    mask[0] = False  # an empty row
+    mask[1] = False
+    mask[1, :4] = True  # an even count
+    for mode in ("lower", "mean"):
+        out = np.asarray(masked_median(x, mask, mode=mode, empty=-7.0))
+        for r in range(6):
+            v = x[r, mask[r]].astype(np.float64)
+            ref = -7.0 if v.size == 0 else (_lower(v) if mode == "lower" else np.median(v))
+            np.testing.assert_allclose(out[r], ref, rtol=1e-7, atol=0, err_msg=f"{mode} row {r}")
+    assert np.isnan(np.asarray(masked_median(x, np.zeros_like(mask)))).all()  # default empty value: NaN
+    with pytest.raises(ValueError, match="mode"):
+        masked_median(x, mask, mode="upper")
