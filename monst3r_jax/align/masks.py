@@ -66,8 +66,8 @@ class GlobalMaskConfig:
     vote: float = 0.5  # score threshold
     smooth: int = 5  # box filter size of the score (odd; 1 = none)
     open_iters: int = 2  # 3x3 binary opening of the thresholded global mask, this many erosions then dilations
-    # edges per jitted chunk: 4 lowers the stage's peak by ~40 MB vs 8 at the same speed (room_orbit; the
-    # result does not depend on it). `global_align` uses min(this, AlignConfig.chunk_size)
+    # edges per jitted chunk: 4 lowers the stage's peak by ~40 MB vs 8 at the same speed (room_orbit, whose
+    # masks and poses came out identical). `global_align` uses min(this, AlignConfig.chunk_size)
     chunk: int = 4
 
     def __post_init__(self):
@@ -281,7 +281,7 @@ def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks,
 
 
 class PairGeometry(NamedTuple):
-    """Each forward pair's own PairViewer estimate (index 0 = edge (i, j), 1 = its mirror (j, i)), numpy."""
+    """Each forward edge e = (i_e, j_e)'s own PairViewer estimate (its world is one of the two cameras), numpy."""
     depth_i: np.ndarray  # (P, H, W) z-depth of frame i_e
     depth_j: np.ndarray  # (P, H, W) z-depth of frame j_e
     K_i: np.ndarray  # (P, 3, 3)
@@ -290,7 +290,7 @@ class PairGeometry(NamedTuple):
     c2w_j: np.ndarray  # (P, 4, 4)
 
 
-def pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, chunk: int = 8, pnp: str = "jax",
+def pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, chunk: int = 4, pnp: str = "jax",
                     min_conf_thr: float = 3.0) -> PairGeometry:
     """The first half of :func:`robust_self_masks`, which needs no optical flow: PairViewer per forward edge.
 
