@@ -47,6 +47,10 @@ def test_layout_round_trip(tmp_path):
     assert np.isneginf(np.load(out / "conf_0.npy")[0, 0])
     z = np.load(out / "reconstruction.npz")
     np.testing.assert_allclose(z["c2w"], rec.c2w)
+    assert set(z.files) == {"images", "c2w", "intrinsics", "depths", "conf", "init_conf", "dynamic_masks", "pts3d"}
+    np.testing.assert_array_equal(z["images"], rec.images)
+    np.testing.assert_array_equal(z["dynamic_masks"], rec.dynamic_masks.astype(bool))
+    np.testing.assert_array_equal(z["depths"], rec.depths.astype(np.float32))
     # world points: frame-0 pixel (u=3, v=2) unprojected on the integer grid
     d = rec.depths[0, 2, 3]
     cam = np.array([(3 - 12) / 30 * d, (2 - 8) / 30 * d, d])
