@@ -56,7 +56,8 @@ def compiler_options() -> dict | None:
 
 def release_programs() -> None:
     """Drop the compiled programs JAX holds, keep its traced jaxprs, then hand the freed heap back to the OS
-    (`utils.release_memory`). Called by `global_align` between stages whose programs differ.
+    (`utils.release_memory`). Called by `global_align` between stages whose programs differ, when a persistent
+    compilation cache is on (`enable_compilation_cache`; the CLI turns it on).
 
     Why: a loaded XLA:CPU program stays resident while JAX's caches hold it, and it is large: the self-mask
     stage's PairViewer program (830 fusions) keeps ~150 MB of kernels and compiler state, far more than its

@@ -49,8 +49,11 @@ class AlignResult:
 
 
 def _release(cfg: AlignConfig) -> None:
-    """Between stages: drop the compiled programs (``cfg.release_programs``) and trim the heap."""
-    if cfg.release_programs:
+    """Between stages: trim the heap, and drop the compiled programs (``cfg.release_programs``) when a
+    persistent compilation cache can give them back (a released program is reloaded in well under a second
+    from it; without one it would be compiled again, seconds to tens of seconds per program)."""
+    reloadable = bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
+    if cfg.release_programs and reloadable:
         _release_programs()
     else:
         release_memory()
@@ -170,17 +173,14 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     timings["solve"] = time.perf_counter() - t
     init_masks = dynamic_masks
     if self_masks and update_masks and not parity:
-        # the solver's programs are dropped around the mask update only if the re-solve can reload them from
-        # the persistent cache (~1 s on room_orbit; compiling them again takes ~10 s): the mask update's own
-        # programs would otherwise stack on them (room_orbit: 878 vs 790 MB peak)
-        reloadable = bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
-        between = _release if reloadable else (lambda cfg: release_memory())
-        between(cfg)
+        # the solver's programs are dropped around the mask update (the re-solve reloads them, ~1 s on
+        # room_orbit): the mask update's own programs would otherwise stack on them (878 vs 790 MB peak)
+        _release(cfg)
         t = time.perf_counter()
         dynamic_masks = _global_mask_update(params, pairs, cfg, init_masks)
         timings["mask_update"] = time.perf_counter() - t
         if resolve_masks:
-            between(cfg)
+            _release(cfg)
             t = time.perf_counter()
             data = data._replace(static=jnp.asarray(~dynamic_masks))  # only the static mask changes
             params, hist = solve(params, data)

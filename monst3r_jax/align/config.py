@@ -34,7 +34,9 @@ class AlignConfig:
     min_conf_thr: float = 3.0  # MST PnP mask (im_conf > thr)
     # --- memory ---
     chunk_size: int = 8  # edges per chunk inside the objective (bounds (E,H,W,.) intermediates)
-    release_programs: bool = True  # jax.clear_caches() between stages (jit.release_programs: ~150-250 MB each)
+    # drop compiled programs between stages when a persistent compilation cache can reload them
+    # (jit.release_programs; room_orbit peak 1.44 -> 0.80 GB with the other session-6 changes)
+    release_programs: bool = True
     # --- window-wise mode (long videos, align/window.py; official demo defaults) ---
     window_wise: bool = False
     window_size: int = 100
