@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -140,17 +139,6 @@ def write_glb(path: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb: np.
     scene.export(str(path))
 
 
-def savez_fast(path, **arrays) -> None:
-    """``np.savez_compressed`` at zlib level 1 (``np.load`` reads it the same way).
-
-    Why: level 6 (numpy's) took 1.05 s for room_orbit's reconstruction.npz, level 1 0.62 s, for a file 1 %
-    larger (18.6 vs 18.4 MB): float maps barely compress either way."""
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for name, a in arrays.items():
-            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
-
-
 def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: bool = False,
                         min_conf_thr: float = 1.1, tum_standard: bool = False, mask_dilation: int = 3,
                         glb: bool = True, colmap: bool = True, report: bool = True) -> pathlib.Path:
@@ -187,9 +175,12 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
             write_colmap(tmp / "colmap", rec, world[static], rec.images[static])
 
     def npz(tmp):
-        savez_fast(tmp / "reconstruction.npz", images=rec.images, c2w=rec.c2w, intrinsics=rec.intrinsics,
-                   depths=rec.depths.astype(np.float32), conf=rec.conf.astype(np.float32),
-                   init_conf=rec.init_conf.astype(np.float32), dynamic_masks=dyn, pts3d=world.astype(np.float32))
+        # numpy's zlib level: level 1 was faster alone (0.62 vs 1.05 s) but not in this writer pool
+        # (2.53 vs 2.49 s), and its larger transient raised the align process's peak by ~20 MB
+        np.savez_compressed(tmp / "reconstruction.npz", images=rec.images, c2w=rec.c2w, intrinsics=rec.intrinsics,
+                            depths=rec.depths.astype(np.float32), conf=rec.conf.astype(np.float32),
+                            init_conf=rec.init_conf.astype(np.float32), dynamic_masks=dyn,
+                            pts3d=world.astype(np.float32))
 
     def scene(tmp):
         if glb:
