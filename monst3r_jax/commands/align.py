@@ -54,12 +54,14 @@ def run(args) -> int:
                                     prev_output=args.prev_output)
     else:
         res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters)
-    rec = Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
+    images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
+    del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
+    rec = Reconstruction(images=images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=res.dynamic_masks, pts3d=res.pts3d,
-                         meta={"pairs": pairs.n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
+                         meta={"pairs": n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
                                "final objective": f"{res.losses['total']:.6g}"})
     write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
-    print(f"aligned {pairs.n_frames} frames, {pairs.n_edges} pairs: "
+    print(f"aligned {n_frames} frames, {n_edges} pairs: "
           + ", ".join(f"{k} {v:.1f}s" for k, v in res.timings.items())
           + f"; objective {res.losses['total']:.6g}; total {time.perf_counter() - t0:.1f}s; "
           f"peak RSS {peak_rss_mb():.0f} MB -> {args.output}")
