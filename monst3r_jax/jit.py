@@ -69,8 +69,10 @@ def release_programs() -> None:
     internals; where they differ (another JAX version) this is ``jax.clear_caches()``.
     ``AlignConfig.release_programs=False`` keeps everything, e.g. when the caller's own jitted functions
     must stay warm."""
+    from monst3r_jax.aot import clear_loaded
     from monst3r_jax.utils import release_memory
 
+    clear_loaded()
     try:
         from jax._src import pjit, util
         from jax._src.lib import _jax
@@ -89,21 +91,41 @@ def release_programs() -> None:
     release_memory()
 
 
-def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, **jit_kwargs):
+def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, persist: bool = False, tuned: bool = True,
+              **jit_kwargs):
     """Decorator like ``jax.jit`` (same keyword arguments); the backend is looked up at the first call,
     so importing a module that uses it does not initialise JAX. ``extra_cpu_options`` are added to
-    CPU_OPTIONS for this function only (CPU backend only, like them)."""
+    CPU_OPTIONS for this function only (CPU backend only, like them); ``tuned=False``: the backend's
+    default options (a plain ``jax.jit``).
+
+    ``persist=True``: while a persistent compilation cache is on, the compiled executables are also stored
+    and loaded without tracing or lowering (`monst3r_jax.aot`; for the few large programs whose tracing and
+    lowering cost a second in every new process). Only with ``static_argnames`` (not ``static_argnums``)."""
     if fun is None:
-        return functools.partial(tuned_jit, extra_cpu_options=extra_cpu_options, **jit_kwargs)
+        return functools.partial(tuned_jit, extra_cpu_options=extra_cpu_options, persist=persist, tuned=tuned,
+                                 **jit_kwargs)
     cache: dict = {}
+
+    def options():
+        if "opts" not in cache:
+            opts = compiler_options() if tuned else None
+            if opts is not None and extra_cpu_options:
+                opts = {**opts, **extra_cpu_options}
+            cache["opts"] = opts
+        return cache["opts"]
 
     def get():
         if "jit" not in cache:
-            opts = compiler_options()
-            if opts is not None and extra_cpu_options:
-                opts = {**opts, **extra_cpu_options}
-            cache["jit"] = jax.jit(fun, compiler_options=opts, **jit_kwargs)
+            cache["jit"] = jax.jit(fun, compiler_options=options(), **jit_kwargs)
         return cache["jit"]
+
+    if persist:
+        if "static_argnums" in jit_kwargs:
+            raise ValueError("tuned_jit(persist=True) keys static arguments by name: use static_argnames")
+        from monst3r_jax.aot import PersistentFunction
+
+        names = jit_kwargs.get("static_argnames", ())
+        return PersistentFunction(fun, get, (names,) if isinstance(names, str) else names, options)
 
     @functools.wraps(fun)
     def wrapped(*args, **kwargs):
@@ -111,6 +133,11 @@ def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, **jit_kwargs):
 
     wrapped.lower = lambda *a, **k: get().lower(*a, **k)
     return wrapped
+
+
+def persistent_cache_enabled() -> bool:
+    """Whether JAX's persistent compilation cache is on (a directory set and the cache enabled)."""
+    return bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
 
 
 def enable_compilation_cache(path: str | None = None) -> str | None:

@@ -139,13 +139,20 @@ def write_glb(path: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb: np.
     scene.export(str(path))
 
 
+def check_output_folder(out: str | os.PathLike, overwrite: bool = False) -> None:
+    """Raise FileExistsError when ``out`` exists and is not an empty folder, unless ``overwrite``. The
+    commands call it before their work, so a bad ``--output`` fails in a second rather than after the run."""
+    out = pathlib.Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise FileExistsError(f"output folder {out} exists and is not empty (use --overwrite)")
+
+
 def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: bool = False,
                         min_conf_thr: float = 1.1, tum_standard: bool = False, mask_dilation: int = 3,
                         glb: bool = True, colmap: bool = True, report: bool = True) -> pathlib.Path:
     """Write `rec` into `out` atomically; refuse a non-empty `out` unless `overwrite`."""
     out = pathlib.Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise FileExistsError(f"output folder {out} exists and is not empty (use --overwrite)")
+    check_output_folder(out, overwrite)
     n, h, w = rec.depths.shape
     for name, arr, shape in [("images", rec.images, (n, h, w, 3)), ("c2w", rec.c2w, (n, 4, 4)),
                              ("intrinsics", rec.intrinsics, (n, 3, 3)), ("conf", rec.conf, (n, h, w)),

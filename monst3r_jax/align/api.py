@@ -24,8 +24,9 @@ import numpy as np
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.mst import image_confidence, mst_init
 from monst3r_jax.align.objective import flow_enabled, loss_report, make_align_data, objective
-from monst3r_jax.align.pairs_io import PairsData
-from monst3r_jax.align.params import cam_to_world, depths, focal_values, intrinsics
+from monst3r_jax.align.pairs_io import PairsData, flow_array
+from monst3r_jax.align.params import decoded
+from monst3r_jax.jit import persistent_cache_enabled
 from monst3r_jax.jit import release_programs as _release_programs
 from monst3r_jax.outputs import unproject_to_world
 from monst3r_jax.utils import release_memory
@@ -52,17 +53,10 @@ def _release(cfg: AlignConfig) -> None:
     """Between stages: trim the heap, and drop the compiled programs (``cfg.release_programs``) when a
     persistent compilation cache can give them back (a released program is reloaded in well under a second
     from it; without one it would be compiled again, seconds to tens of seconds per program)."""
-    reloadable = bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
-    if cfg.release_programs and reloadable:
+    if cfg.release_programs and persistent_cache_enabled():
         _release_programs()
     else:
         release_memory()
-
-
-def _flow_array(f) -> np.ndarray:
-    """A backend's flows as float32, or float16 as they come (DISFlow's exact rounded values, half the memory)."""
-    f = np.asarray(f)
-    return f if f.dtype in (np.float16, np.float32) else f.astype(np.float32)
 
 
 def compute_dynamic_masks(pairs: PairsData, cfg: AlignConfig, normalise: str = "minmax", pnp: str = "jax"):
@@ -104,7 +98,7 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
 
         backend = flow_backend or DISFlow(progress=progress)
         fij, fji = backend(pairs.images, pairs.edges)
-        pairs = dataclasses.replace(pairs, flow_ij=_flow_array(fij), flow_ji=_flow_array(fji))
+        pairs = dataclasses.replace(pairs, flow_ij=flow_array(fij), flow_ji=flow_array(fji))
         timings["flow"] = time.perf_counter() - t
         release_memory()
         t = time.perf_counter()
@@ -191,12 +185,13 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
         total, terms = hist["final_objective"], hist["final_terms"]  # evaluated by the solver at these params
     else:
         total, terms = objective(params, data, cfg, epoch=cfg.niter)
-    c2w = np.asarray(cam_to_world(params), np.float64)
-    k = np.asarray(intrinsics(params), np.float64)
+    c2w, k, f, d = decoded(params)
+    c2w = np.asarray(c2w, np.float64)
+    k = np.asarray(k, np.float64)
     if k.shape[0] != pairs.n_frames:
         k = np.broadcast_to(k, (pairs.n_frames, 3, 3)).copy()
-    f = np.broadcast_to(np.asarray(focal_values(params), np.float64).reshape(-1), (pairs.n_frames,)).copy()
-    d = np.asarray(depths(params), np.float32)
+    f = np.broadcast_to(np.asarray(f, np.float64).reshape(-1), (pairs.n_frames,)).copy()
+    d = np.asarray(d, np.float32)
     im_conf = image_confidence(pairs)
     pts3d = unproject_to_world(d, k.astype(np.float32), c2w.astype(np.float32))
     conf = im_conf
@@ -208,7 +203,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
         timings["clean"] = time.perf_counter() - t
     _release(cfg)  # the caller writes outputs next; this call's programs and temporaries are not needed
     return AlignResult(c2w=c2w, focals=f, intrinsics=k, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d,
-                       conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(cam_to_world(params0)),
+                       conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(decoded(params0)[0]),
                        losses=loss_report(total, terms),
                        timings=timings, history=hist, init_dynamic_masks=init_masks)
 
@@ -217,9 +212,10 @@ def _global_mask_update(params, pairs: PairsData, cfg: AlignConfig, init_masks):
     """S_t ∨ global test, from the solved poses, intrinsics and depths (align/masks.py)."""
     from monst3r_jax.align.masks import GlobalMaskConfig, update_masks_global
 
-    k = np.asarray(intrinsics(params), np.float32)
+    c2w, k, _, d = decoded(params)
+    k = np.asarray(k, np.float32)
     if k.shape[0] != pairs.n_frames:
         k = np.broadcast_to(k, (pairs.n_frames, 3, 3))
-    return update_masks_global(np.asarray(cam_to_world(params)), k, np.asarray(depths(params)), pairs.flow_ij,
+    return update_masks_global(np.asarray(c2w), k, np.asarray(d), pairs.flow_ij,
                                pairs.flow_ji, pairs.edges, init_masks,
                                GlobalMaskConfig(chunk=min(cfg.chunk_size, GlobalMaskConfig.chunk))).masks

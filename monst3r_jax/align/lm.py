@@ -87,7 +87,7 @@ class LMConfig:
     tile_pixels: int | None = 8192
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU)
+@tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU, persist=True)
 def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     """(objective with the held gate, official objective, flow_i + flow_j, kept flow elements (2,), terms).
 
@@ -104,7 +104,7 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     return held, total, flow, kept, terms
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"), extra_cpu_options=_LM_CPU)
+@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"), extra_cpu_options=_LM_CPU, persist=True)
 def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated, kept,
           max_dl=None, tile=None):
     """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays;

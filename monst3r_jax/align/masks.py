@@ -48,6 +48,7 @@ from jax.scipy.ndimage import map_coordinates
 from monst3r_jax.geometry.egoflow import HIGHEST, ego_flow
 from monst3r_jax.geometry.median import masked_median_nonneg
 from monst3r_jax.geometry.motion import flow_error_map
+from monst3r_jax.jit import tuned_jit
 
 __all__ = ["SELF_MASK_CONFIG", "GlobalMaskConfig", "GlobalMasks", "update_masks_global", "robust_self_masks",
            "pair_geometries", "PairGeometry",
@@ -167,7 +168,8 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
     return vote & valid, valid, vote & inside, inside
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "n_frames"))
+# persist: a new process loads its executable instead of tracing and lowering it again (monst3r_jax.aot)
+@functools.partial(tuned_jit, static_argnames=("cfg", "n_frames"), tuned=False, persist=True)
 def _chunk_votes(acc, geo, ei, ej, use_i, use_j, fij, fji, cfg, n_frames):
     """Accumulate one chunk of B edges into acc = 4 x (N, H, W): votes / valid maps, with and without FB check.
 
@@ -205,15 +207,6 @@ def _box_sum(x, k: int):
     """(N, H, W) sum over a k x k window (zero padding)."""
     pad = [(0, 0), (k // 2, k // 2), (k // 2, k // 2)]
     return jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, k, k), (1, 1, 1), pad)
-
-
-def _box_mean(x, k: int):
-    """(N, H, W) mean over a k x k window, normalised by the in-image count at the borders.
-
-    The counts come from numpy: XLA would constant-fold a reduce_window over a constant, which takes minutes.
-    """
-    H, W = x.shape[-2:]
-    return _box_sum(x, k) / jnp.asarray(np.outer(_window_counts(H, k), _window_counts(W, k)))
 
 
 def update_masks_global(c2w, K, depths, flow_ij, flow_ji, edges, init_masks=None,
@@ -266,6 +259,17 @@ def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks,
         acc = _chunk_votes(acc, geometry(e), jnp.asarray(edges[e, 0]), jnp.asarray(edges[e, 1]),
                                 jnp.asarray(use_i[sl] & real, jnp.float32), jnp.asarray(use_j[sl] & real, jnp.float32),
                                 jnp.asarray(fij[e], jnp.float32), jnp.asarray(fji[e], jnp.float32), cfg, N)
+    H, W = shape[1:]
+    counts = np.outer(_window_counts(H, cfg.smooth), _window_counts(W, cfg.smooth)) if cfg.smooth > 1 else None
+    glob, score, den = (np.asarray(a) for a in _finish_votes(acc, counts, cfg))
+    out = glob if init_masks is None else glob | init_masks
+    return GlobalMasks(masks=out, global_masks=glob, score=score, n_valid=den)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _finish_votes(acc, counts, cfg):
+    """Vote fractions -> (global masks, score, valid counts), (N, H, W) each; one program (eager, these ~15
+    ops would each be looked up and loaded in every new process)."""
     num, den, num_any, den_any = acc
     score = jnp.where(den > 0, num / jnp.maximum(den, 1.0), 0.0)
     # no FB-consistent map at all: mostly fast movers (their flow is the hard part) and occlusions, so these
@@ -273,11 +277,10 @@ def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks,
     # frames of room_orbit, -0.03 on street_walk)
     score_any = jnp.where(den_any > 0, num_any / jnp.maximum(den_any, 1.0), 0.0)
     score = jnp.where(den > 0, score, score_any)
-    if cfg.smooth > 1:
-        score = _box_mean(score, cfg.smooth)
-    glob = np.asarray(_opening(score > cfg.vote, cfg.open_iters))
-    out = glob if init_masks is None else glob | init_masks
-    return GlobalMasks(masks=out, global_masks=glob, score=np.asarray(score), n_valid=np.asarray(den))
+    if counts is not None:  # k x k mean, normalised by the in-image count at the borders
+        # (the counts are an argument: XLA would constant-fold a reduce_window over a constant, for minutes)
+        score = _box_sum(score, cfg.smooth) / counts
+    return _opening(score > cfg.vote, cfg.open_iters), score, den
 
 
 class PairGeometry(NamedTuple):

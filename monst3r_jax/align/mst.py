@@ -79,6 +79,8 @@ def _focal(pts) -> float:
 
 
 _procrustes = jax.jit(rigid_points_registration)
+# one program instead of ~40 eager ops, each looked up and loaded again in every new process
+_encode = jax.jit(encode_params, static_argnames=("shared_focal",))
 
 
 def _register(src, dst, conf):
@@ -219,6 +221,6 @@ def _from_pts3d(pairs, cfg, pts3d, poses, focals, tree, scores, pnp_frames) -> M
     pts = np.stack(pts3d) * k  # (N, H, W, 3) world points
     rel = np.einsum("nji,nhwj->nhwi", c2w[:, :3, :3], pts - c2w[:, None, None, :3, 3])
     depth = rel[..., 2]
-    params = encode_params(c2w, focals, depth, (R, T, s), shared_focal=cfg.shared_focal)
+    params = _encode(c2w, focals, depth, (R, T, s), shared_focal=cfg.shared_focal)
     return MSTInit(params=params, tree_edges=np.asarray(tree, np.int32), focals=focals, poses=poses,
                    scores=scores, pnp_frames=pnp_frames)

@@ -38,6 +38,13 @@ _REQUIRED = ("edges", "pts1", "conf1", "pts2", "conf2", "images")
 _OPTIONAL = ("flow_ij", "flow_ji", "dynamic_masks", "meta")
 
 
+def flow_array(f) -> np.ndarray:
+    """Flows as stored: float16 or float32 kept as they are (DIS flows are float16-exact, half the memory;
+    every consumer computes in float32), anything else cast to float32."""
+    f = np.asarray(f)
+    return f if f.dtype in (np.float16, np.float32) else f.astype(np.float32)
+
+
 @dataclasses.dataclass
 class PairsData:
     edges: np.ndarray  # (E, 2) int32
@@ -109,8 +116,7 @@ class PairsData:
             if a is not None:
                 a = np.asarray(a)
                 shape_of(key, a, (ne, 2, h, w))
-                # float16 is kept (DIS flows are float16-exact; consumers compute in float32)
-                setattr(self, key, a if a.dtype in (np.float16, np.float32) else a.astype(np.float32))
+                setattr(self, key, flow_array(a))
         if self.dynamic_masks is not None:
             a = np.asarray(self.dynamic_masks)
             shape_of("dynamic_masks", a, (n, h, w))

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -86,6 +87,13 @@ def intrinsics(params: AlignParams) -> jnp.ndarray:
 def depths(params: AlignParams) -> jnp.ndarray:
     """(N, H, W) z-depth."""
     return jnp.exp(params.log_depth)
+
+
+@jax.jit
+def decoded(params: AlignParams):
+    """(c2w (N, 4, 4), K (N, 3, 3), focals (N,), depths (N, H, W)) in one program (eager, these are ~40 small
+    ops, each looked up and loaded again in every new process)."""
+    return cam_to_world(params), intrinsics(params), focal_values(params), depths(params)
 
 
 def pw_scales(params: AlignParams, norm_pw_scale: bool = True) -> jnp.ndarray:

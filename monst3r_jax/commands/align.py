@@ -37,10 +37,11 @@ def run(args) -> int:
     from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
-    from monst3r_jax.outputs import Reconstruction, write_output_folder
+    from monst3r_jax.outputs import Reconstruction, check_output_folder, write_output_folder
     from monst3r_jax.utils import peak_rss_mb
 
     t0 = time.perf_counter()
+    check_output_folder(args.output, args.overwrite)
     pairs = load_pairs(args.pairs)
     cfg = AlignConfig(niter=args.niter, schedule=args.schedule, lr=args.lr, flow_loss_weight=args.flow_loss_weight,
                       translation_weight=args.translation_weight,

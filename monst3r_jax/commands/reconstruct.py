@@ -30,12 +30,11 @@ def run(args) -> int:
 
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.io.checkpoint import load_model
-    from monst3r_jax.outputs import write_output_folder
+    from monst3r_jax.outputs import check_output_folder, write_output_folder
     from monst3r_jax.pipeline import PipelineConfig, reconstruct
 
     out = pathlib.Path(args.output)
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
-        raise FileExistsError(f"output folder {out} exists and is not empty (use --overwrite)")
+    check_output_folder(out, args.overwrite)
     t0 = time.perf_counter()
     model, params = load_model(args.weights)
     cfg = PipelineConfig(size=args.size, fps=args.fps, num_frames=args.num_frames, mode=args.mode,

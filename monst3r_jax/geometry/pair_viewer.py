@@ -186,6 +186,6 @@ def pair_viewer(pred1_pts, pred1_conf, pred2_pts, pred2_conf, pnp="jax", min_con
     )
 
 
-@functools.partial(tuned_jit, static_argnames=("min_conf_thr",))
+@functools.partial(tuned_jit, static_argnames=("min_conf_thr",), persist=True)
 def _pair_viewer_jit(p1, c1, p2, c2, min_conf_thr):
     return pair_viewer(p1, c1, p2, c2, pnp="jax", min_conf_thr=min_conf_thr)

@@ -27,9 +27,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from monst3r_jax.geometry.rotation import rotvec_to_rotmat, skew
 
@@ -153,6 +151,10 @@ def refine_pose(R0, t0, x, m, w, f, max_steps: int = 10, cost: str = "pixel"):
     """
     if cost not in ("pixel", "object"):
         raise ValueError(f"refine_pose: cost must be 'pixel' or 'object', got {cost!r}")
+    # imported here: optimistix + lineax + equinox take ~0.3 s to import, and the default refiner does not use them
+    import lineax as lx
+    import optimistix as optx
+
     fn = _residuals if cost == "pixel" else _residuals_object
     y0 = jnp.concatenate([jnp.zeros(3, t0.dtype), t0])
     solver = optx.GaussNewton(rtol=1e-5, atol=1e-7, linear_solver=lx.Normal(lx.Cholesky()))

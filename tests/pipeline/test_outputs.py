@@ -107,3 +107,16 @@ def test_report_written(tmp_path):
     assert "report_trajectory.png" in page and "<td>pairs</td><td>12</td>" in page
     img = np.asarray(PIL.Image.open(out / "report_frames.png"))
     assert img.shape[0] > 100 and img.std() > 0  # a real picture, not blank
+
+
+def test_align_command_refuses_a_non_empty_output_before_any_work(tmp_path, monkeypatch, capsys):
+    from monst3r_jax.align import pairs_io
+    from monst3r_jax.cli import main
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    monkeypatch.setattr(pairs_io, "load_pairs", lambda *a, **k: pytest.fail("pairs loaded before the check"))
+    assert main(["align", "--pairs", str(tmp_path / "missing.npz"), "--output", str(out)]) == 2
+    assert f"output folder {out} exists and is not empty" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "x"

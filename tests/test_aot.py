@@ -1,0 +1,110 @@
+"""monst3r_jax.aot: stored executables load in a new process without tracing, give the jitted values, and are
+skipped where they cannot be keyed or loaded safely."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+# A function with a static argument, a pytree argument and a LAPACK Cholesky (a custom call that a fresh
+# process must register before it can run a loaded program). TRACES counts Python traces of its body.
+_SCRIPT = r"""
+import json, sys
+from typing import NamedTuple
+import jax, jax.numpy as jnp, numpy as np
+from monst3r_jax.jit import enable_compilation_cache, tuned_jit
+enable_compilation_cache(sys.argv[1])
+TRACES = []
+
+class Pair(NamedTuple):
+    a: jax.Array
+    b: jax.Array
+
+@tuned_jit(static_argnames=("k",), persist=True)
+def f(p, y, k=2):
+    TRACES.append(1)
+    m = p.a @ p.a.T + k * jnp.eye(p.a.shape[0])
+    return {"chol": jnp.linalg.cholesky(m), "s": jnp.sin(p.b) * y}
+
+@tuned_jit(persist=True)
+def cb(x):
+    TRACES.append(1)
+    return jax.pure_callback(lambda v: np.asarray(v) * 2, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+
+a = jnp.asarray(np.arange(12, dtype=np.float32).reshape(3, 4) / 10)
+out = f(Pair(a, jnp.arange(3.0)), 0.5, k=int(sys.argv[2]))
+extra = {}
+if sys.argv[3] == "vmap":  # traced arguments: the plain jit path
+    extra["vmap"] = np.asarray(jax.vmap(lambda y: f(Pair(a, jnp.arange(3.0)), y)["s"])(jnp.ones(2))).tolist()
+if sys.argv[3] == "callback":
+    extra["cb"] = np.asarray(cb(jnp.arange(3.0))).tolist()
+print(json.dumps({"traces": len(TRACES), "chol": np.asarray(out["chol"]).tolist(),
+                  "s": np.asarray(out["s"]).tolist(), **extra}))
+"""
+
+
+def _run(cache, k=2, mode="plain"):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _SCRIPT, str(cache), str(k), mode], env=env, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _reference(k):
+    a = np.arange(12, dtype=np.float64).reshape(3, 4) / 10
+    return np.linalg.cholesky(a @ a.T + k * np.eye(3)), np.sin(np.arange(3.0)) * 0.5
+
+
+def _files(cache):
+    d = cache / "monst3r_exec"
+    return sorted(p.name for p in d.iterdir()) if d.exists() else []
+
+
+def test_a_stored_executable_loads_in_a_new_process_without_tracing(tmp_path):
+    cache = tmp_path / "xla"
+    first = _run(cache)
+    assert first["traces"] == 1 and len(_files(cache)) == 1
+    second = _run(cache)  # a new process: loaded from the file, the Python function is never traced
+    assert second["traces"] == 0
+    chol, s = _reference(2)
+    for out in (first, second):  # float32 program vs float64 numpy
+        np.testing.assert_allclose(out["chol"], chol, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(out["s"], s, rtol=0, atol=1e-6)
+    assert second["chol"] == first["chol"] and second["s"] == first["s"]  # the same executable: same bits
+    other = _run(cache, k=3)  # another static value is another program (traced, stored beside the first)
+    assert other["traces"] == 1 and len(_files(cache)) == 2
+    np.testing.assert_allclose(other["chol"], _reference(3)[0], rtol=0, atol=1e-5)
+
+
+def test_a_damaged_file_is_compiled_again_and_replaced(tmp_path):
+    cache = tmp_path / "xla"
+    _run(cache)
+    (path,) = (cache / "monst3r_exec").iterdir()
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    out = _run(cache)
+    assert out["traces"] == 1
+    np.testing.assert_allclose(out["chol"], _reference(2)[0], rtol=0, atol=1e-5)
+    assert _run(cache)["traces"] == 0  # the file was rewritten and loads again
+
+
+def test_traced_arguments_and_host_callbacks_take_the_plain_jit_path(tmp_path):
+    cache = tmp_path / "xla"
+    out = _run(cache, mode="vmap")
+    np.testing.assert_allclose(out["vmap"], [np.sin(np.arange(3.0))] * 2, rtol=0, atol=1e-6)
+    out = _run(cache, mode="callback")
+    assert out["cb"] == [0.0, 2.0, 4.0]
+    # only f's program is stored: the vmapped call is traced under jax.vmap, and a program with a Python
+    # callback (a pointer into one process) is never written
+    assert [n.split("-")[0] for n in _files(cache)] == ["f"]
+
+
+def test_nothing_is_stored_without_a_persistent_cache(tmp_path):
+    out = _run("off")  # enable_compilation_cache("off"): JAX's cache and this one stay off
+    assert out["traces"] == 1
+    np.testing.assert_allclose(out["chol"], _reference(2)[0], rtol=0, atol=1e-5)
+    assert not list(tmp_path.iterdir())
