@@ -9,14 +9,15 @@ and loaded back without tracing or lowering.
 
 Key: the function's module and name, its static arguments (``repr``), the tree structure and the abstract
 values (shape, dtype, weak type) of its other arguments, plus a salt over everything else the program can
-depend on: the source of every module of this package, the jax/jaxlib versions, the backend and device
+depend on: the source of every module of this package, the jax/jaxlib/numpy versions, the backend and device
 kind, the compiler options, ``XLA_FLAGS`` and the JAX settings that change tracing (x64, matmul precision,
 dtype promotion, PRNG). Any change gives a new file; stale files are never read, only left behind.
 
 Active only while JAX's persistent cache is on (`jit.persistent_cache_enabled`; the CLI turns it on): the
 files go to ``<cache dir>/monst3r_exec``. Otherwise, and for calls it cannot key safely (traced arguments
 under ``jax.vmap``/``grad``, arrays on another device or sharded, static values without a stable ``repr``),
-the call is the plain jitted function. Loaded executables are kept per process until `clear_loaded`
+the call is the plain jitted function; so is every call of a nested function or lambda (it may close over
+values no key sees): decorate module-level functions only. Loaded executables are kept per process until `clear_loaded`
 (called by `jit.release_programs`). A file that fails to load is replaced by a fresh compilation.
 """
 
@@ -68,9 +69,10 @@ def _source_digest() -> str:
 
 def _salt(options) -> str:
     import jaxlib
+    import numpy as np
 
     dev = jax.devices()[0]
-    parts = [str(_FORMAT), _source_digest(), jax.__version__, jaxlib.__version__, dev.platform,
+    parts = [str(_FORMAT), _source_digest(), jax.__version__, jaxlib.__version__, np.__version__, dev.platform,
              getattr(dev, "device_kind", ""), repr(sorted((options or {}).items())), os.environ.get("XLA_FLAGS", "")]
     parts += [f"{k}={getattr(jax.config, k, None)!r}" for k in _CONFIG_KEYS]
     return "\n".join(parts)
@@ -118,7 +120,9 @@ class PersistentFunction:
         self._fun, self._make_jit, self._options = fun, make_jit, options
         self._sig = inspect.signature(fun)
         kinds = {p.kind for p in self._sig.parameters.values()}
-        self._keyable = not kinds & {inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD}
+        # a nested function or lambda can close over values that are in no key: never stored
+        self._keyable = (not kinds & {inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD}
+                         and "<" not in fun.__qualname__)
         self._static = tuple(static_argnames)
         self._name = f"{fun.__module__}.{fun.__qualname__}"
         functools.update_wrapper(self, fun)

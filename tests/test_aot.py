@@ -35,6 +35,12 @@ def cb(x):
     TRACES.append(1)
     return jax.pure_callback(lambda v: np.asarray(v) * 2, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
 
+def make(c):  # a closure: the same name for different programs
+    @tuned_jit(persist=True)
+    def g(x):
+        return x * c
+    return g
+
 a = jnp.asarray(np.arange(12, dtype=np.float32).reshape(3, 4) / 10)
 out = f(Pair(a, jnp.arange(3.0)), 0.5, k=int(sys.argv[2]))
 extra = {}
@@ -42,6 +48,8 @@ if sys.argv[3] == "vmap":  # traced arguments: the plain jit path
     extra["vmap"] = np.asarray(jax.vmap(lambda y: f(Pair(a, jnp.arange(3.0)), y)["s"])(jnp.ones(2))).tolist()
 if sys.argv[3] == "callback":
     extra["cb"] = np.asarray(cb(jnp.arange(3.0))).tolist()
+if sys.argv[3] == "nested":
+    extra["nested"] = [float(make(c)(jnp.float32(1.0))) for c in (2.0, 3.0)]
 print(json.dumps({"traces": len(TRACES), "chol": np.asarray(out["chol"]).tolist(),
                   "s": np.asarray(out["s"]).tolist(), **extra}))
 """
@@ -92,14 +100,16 @@ def test_a_damaged_file_is_compiled_again_and_replaced(tmp_path):
     assert _run(cache)["traces"] == 0  # the file was rewritten and loads again
 
 
-def test_traced_arguments_and_host_callbacks_take_the_plain_jit_path(tmp_path):
+def test_traced_arguments_callbacks_and_closures_take_the_plain_jit_path(tmp_path):
     cache = tmp_path / "xla"
     out = _run(cache, mode="vmap")
     np.testing.assert_allclose(out["vmap"], [np.sin(np.arange(3.0))] * 2, rtol=0, atol=1e-6)
     out = _run(cache, mode="callback")
     assert out["cb"] == [0.0, 2.0, 4.0]
-    # only f's program is stored: the vmapped call is traced under jax.vmap, and a program with a Python
-    # callback (a pointer into one process) is never written
+    for _ in range(2):  # twice: a stored closure would give the first constant to both
+        assert _run(cache, mode="nested")["nested"] == [2.0, 3.0]
+    # only f's program is stored: the vmapped call is traced under jax.vmap, a program with a Python
+    # callback (a pointer into one process) is never written, nor is a closure's
     assert [n.split("-")[0] for n in _files(cache)] == ["f"]
 
 
@@ -108,3 +118,12 @@ def test_nothing_is_stored_without_a_persistent_cache(tmp_path):
     assert out["traces"] == 1
     np.testing.assert_allclose(out["chol"], _reference(2)[0], rtol=0, atol=1e-5)
     assert not list(tmp_path.iterdir())
+
+
+def test_release_programs_forgets_the_loaded_executables():
+    from monst3r_jax import aot
+    from monst3r_jax.jit import release_programs
+
+    aot._LOADED["probe"] = object()
+    release_programs()
+    assert "probe" not in aot._LOADED
