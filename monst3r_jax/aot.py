@@ -11,7 +11,7 @@ Key: the function's module and name, its static arguments (``repr``), the tree s
 values (shape, dtype, weak type) of its other arguments, plus a salt over everything else the program can
 depend on: the source of every module of this package, the jax/jaxlib/numpy versions, the backend and device
 kind, the compiler options, ``XLA_FLAGS`` and the JAX settings that change tracing (x64, matmul precision,
-dtype promotion, PRNG). Any change gives a new file; stale files are never read, only left behind.
+dtype promotion, PRNG). Any change gives a new file, which replaces the files of the same call from before the change.
 
 Active only while JAX's persistent cache is on (`jit.persistent_cache_enabled`; the CLI turns it on): the
 files go to ``<cache dir>/monst3r_exec``. Otherwise, and for calls it cannot key safely (traced arguments
@@ -135,8 +135,7 @@ class PersistentFunction:
 
         if not (self._keyable and persistent_cache_enabled()):
             return self._make_jit()(*args, **kwargs)
-        bound = self._sig.bind(*args, **kwargs)
-        bound.apply_defaults()
+        bound = self._sig.bind(*args, **kwargs)  # defaults not applied: as in jax.jit they stay Python values
         allargs = dict(bound.arguments)
         statics = tuple((n, allargs.pop(n)) for n in self._static if n in allargs)
         leaves, tree = jax.tree_util.tree_flatten(allargs)
@@ -164,10 +163,13 @@ class PersistentFunction:
         static_repr = repr(statics)
         if _ADDRESS.search(static_repr):  # e.g. a function or object without a value repr: no stable key
             return None
-        text = "\n".join([_salt(self._options()), self._name, static_repr, str(tree), repr(avals)])
-        digest = hashlib.sha256(text.encode()).hexdigest()[:40]
+        call = "\n".join([self._name, static_repr, str(tree), repr(avals)])
+        h_call = hashlib.sha256(call.encode()).hexdigest()[:24]
+        h_salt = hashlib.sha256(_salt(self._options()).encode()).hexdigest()[:24]
         folder = pathlib.Path(jax.config.jax_compilation_cache_dir) / "monst3r_exec"
-        path = folder / f"{self._fun.__name__}-{digest}.jexec"
+        # one file per call signature: the salt part changes with the package source / jax version, and the
+        # older files of the same call are removed when a new one is written (nothing could read them again)
+        path = folder / f"{self._fun.__name__}-{h_call}-{h_salt}.jexec"
         if path.exists():
             try:
                 with open(path, "rb") as fh:
@@ -186,6 +188,9 @@ class PersistentFunction:
             with atomic_path(path) as tmp:
                 with open(tmp, "wb") as fh:
                     pickle.dump((_FORMAT, in_tree, out_tree, payload), fh, protocol=pickle.HIGHEST_PROTOCOL)
+            for old in folder.glob(f"{self._fun.__name__}-{h_call}-*.jexec"):
+                if old != path:
+                    old.unlink(missing_ok=True)
         except Exception:  # read-only or full folder, a backend that cannot serialise: run, just not stored
             pass
         return compiled

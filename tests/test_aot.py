@@ -25,9 +25,11 @@ class Pair(NamedTuple):
     b: jax.Array
 
 @tuned_jit(static_argnames=("k",), persist=True)
-def f(p, y, k=2):
+def f(p, y, k=2, shift=None):
     TRACES.append(1)
     m = p.a @ p.a.T + k * jnp.eye(p.a.shape[0])
+    if shift is not None:  # an omitted default stays a Python value (as with jax.jit)
+        m = m + shift
     return {"chol": jnp.linalg.cholesky(m), "s": jnp.sin(p.b) * y}
 
 @tuned_jit(persist=True)
@@ -87,6 +89,14 @@ def test_a_stored_executable_loads_in_a_new_process_without_tracing(tmp_path):
     other = _run(cache, k=3)  # another static value is another program (traced, stored beside the first)
     assert other["traces"] == 1 and len(_files(cache)) == 2
     np.testing.assert_allclose(other["chol"], _reference(3)[0], rtol=0, atol=1e-5)
+    # a file of the same call from another package version (another salt) goes when the new one is written
+    folder = cache / "monst3r_exec"
+    k2 = min(folder.iterdir(), key=lambda p: p.stat().st_mtime)  # the first run's (k=2) file
+    stale = folder / (k2.name.rsplit("-", 1)[0] + "-" + "0" * 24 + ".jexec")
+    stale.write_bytes(b"from another version")
+    k2.unlink()
+    assert _run(cache)["traces"] == 1
+    assert not stale.exists() and len(_files(cache)) == 2
 
 
 def test_a_damaged_file_is_compiled_again_and_replaced(tmp_path):

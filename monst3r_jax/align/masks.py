@@ -266,7 +266,7 @@ def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks,
     return GlobalMasks(masks=out, global_masks=glob, score=score, n_valid=den)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@functools.partial(tuned_jit, static_argnames=("cfg",), tuned=False, persist=True)
 def _finish_votes(acc, counts, cfg):
     """Vote fractions -> (global masks, score, valid counts), (N, H, W) each; one program (eager, these ~15
     ops would each be looked up and loaded in every new process)."""

@@ -38,6 +38,7 @@ from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
 from monst3r_jax.geometry.pair_viewer import cv2_pnp
 from monst3r_jax.geometry.pnp import jitted_fast_pnp
 from monst3r_jax.geometry.procrustes import rigid_points_registration
+from monst3r_jax.jit import tuned_jit
 from monst3r_jax.utils import to_device_shared
 
 
@@ -67,7 +68,8 @@ def image_confidence(pairs: PairsData) -> np.ndarray:
     return out
 
 
-@jax.jit
+# persist: in a new process these load as executables, not traced and lowered again (monst3r_jax.aot)
+@functools.partial(tuned_jit, tuned=False, persist=True)
 def _focal_jit(pts):
     h, w = pts.shape[:2]
     return estimate_focal_knowing_depth(pts[None], jnp.array([[w / 2.0, h / 2.0]], pts.dtype))[0]
@@ -78,9 +80,9 @@ def _focal(pts) -> float:
     return float(_focal_jit(jnp.asarray(pts, jnp.float32)))
 
 
-_procrustes = jax.jit(rigid_points_registration)
+_procrustes = tuned_jit(rigid_points_registration, tuned=False, persist=True)
 # one program instead of ~40 eager ops, each looked up and loaded again in every new process
-_encode = jax.jit(encode_params, static_argnames=("shared_focal",))
+_encode = tuned_jit(encode_params, static_argnames=("shared_focal",), tuned=False, persist=True)
 
 
 def _register(src, dst, conf):
@@ -191,7 +193,7 @@ def mst_init(pairs: PairsData, cfg: AlignConfig | None = None, parity: bool = Tr
                        pnp_frames)
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
+@functools.partial(tuned_jit, static_argnames=("chunk",), tuned=False, persist=True)
 def _pair_registration(pts1, world, ei, conf1, chunk: int):
     """Weighted Sim(3) of every edge's view-1 points onto its frame's world points, ``chunk`` edges at a time
     (a vmap over all E edges held ~5 (E, P, 3) temporaries: +440 MB on room_orbit)."""

@@ -24,11 +24,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.geometry.rotation import quat_xyzw_to_rotmat, rotmat_to_quat_xyzw, signed_log1p
+from monst3r_jax.jit import tuned_jit
 
 FOCAL_BREAK = 20.0
 BASE_SCALE = 0.5
@@ -89,11 +89,17 @@ def depths(params: AlignParams) -> jnp.ndarray:
     return jnp.exp(params.log_depth)
 
 
-@jax.jit
 def decoded(params: AlignParams):
     """(c2w (N, 4, 4), K (N, 3, 3), focals (N,), depths (N, H, W)) in one program (eager, these are ~40 small
     ops, each looked up and loaded again in every new process)."""
+    return _decoded(params)
+
+
+def _decode_all(params: AlignParams):
     return cam_to_world(params), intrinsics(params), focal_values(params), depths(params)
+
+
+_decoded = tuned_jit(_decode_all, tuned=False, persist=True)
 
 
 def pw_scales(params: AlignParams, norm_pw_scale: bool = True) -> jnp.ndarray:
