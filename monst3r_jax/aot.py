@@ -17,7 +17,10 @@ Active only while JAX's persistent cache is on (`jit.persistent_cache_enabled`; 
 files go to ``<cache dir>/monst3r_exec``. Otherwise, and for calls it cannot key safely (traced arguments
 under ``jax.vmap``/``grad``, arrays on another device or sharded, static values without a stable ``repr``),
 the call is the plain jitted function; so is every call of a nested function or lambda (it may close over
-values no key sees): decorate module-level functions only. Loaded executables are kept per process until `clear_loaded`
+values no key sees): decorate module-level functions only. A program with a custom call other than LAPACK's
+(e.g. a Python callback, a pointer into one process) is compiled, run and not stored. The files are pickles
+holding machine code, trusted like JAX's own cache entries: they are written private to the user (mode 0600);
+do not point the cache at a folder others can write to. Loaded executables are kept per process until `clear_loaded`
 (called by `jit.release_programs`). A file that fails to load is replaced by a fresh compilation.
 """
 
