@@ -136,27 +136,38 @@ class PersistentFunction:
     def __call__(self, *args, **kwargs):
         from monst3r_jax.jit import persistent_cache_enabled
 
-        if not (self._keyable and persistent_cache_enabled()):
+        found = None
+        if self._keyable and persistent_cache_enabled():
+            try:
+                found = self._find(args, kwargs)
+            except Exception:  # the store itself failed (e.g. another JAX version's API): the plain jit path,
+                found = None  # which also raises a genuine error of the function with its usual message
+        if found is None:
             return self._make_jit()(*args, **kwargs)
+        compiled, dynamic = found
+        return compiled(**dynamic)
+
+    def _find(self, args, kwargs):
+        """(executable, dynamic arguments by name), or None when this call cannot be stored."""
         bound = self._sig.bind(*args, **kwargs)  # defaults not applied: as in jax.jit they stay Python values
-        allargs = dict(bound.arguments)
-        statics = tuple((n, allargs.pop(n)) for n in self._static if n in allargs)
-        leaves, tree = jax.tree_util.tree_flatten(allargs)
+        dynamic = dict(bound.arguments)
+        statics = tuple((n, dynamic.pop(n)) for n in self._static if n in dynamic)
+        leaves, tree = jax.tree_util.tree_flatten(dynamic)
         device = jax.devices()[0]
         avals = tuple(_aval(x, device) for x in leaves)
         if any(a is None for a in avals):
-            return self._make_jit()(*args, **kwargs)
+            return None
         try:
             key = (id(self), statics, tree, avals)
             compiled = _LOADED.get(key)
         except TypeError:  # an unhashable static value: jax.jit rejects it with its own message
-            return self._make_jit()(*args, **kwargs)
+            return None
         if compiled is None:
             compiled = self._load_or_compile(bound.arguments, statics, tree, avals)
             if compiled is None:
-                return self._make_jit()(*args, **kwargs)
+                return None
             _LOADED[key] = compiled
-        return compiled(**allargs)
+        return compiled, dynamic
 
     def _load_or_compile(self, arguments, statics, tree, avals):
         from jax.experimental.serialize_executable import deserialize_and_load, serialize

@@ -50,6 +50,12 @@ if sys.argv[3] == "vmap":  # traced arguments: the plain jit path
     extra["vmap"] = np.asarray(jax.vmap(lambda y: f(Pair(a, jnp.arange(3.0)), y)["s"])(jnp.ones(2))).tolist()
 if sys.argv[3] == "callback":
     extra["cb"] = np.asarray(cb(jnp.arange(3.0))).tolist()
+if sys.argv[3] == "broken":  # the store fails (e.g. another JAX version's API): the plain jit result
+    import monst3r_jax.aot as aot
+    def fail(lowered):
+        raise RuntimeError("no serialisation here")
+    aot._fresh_compile = fail
+    extra["broken"] = np.asarray(f(Pair(a, jnp.arange(3.0)), 0.5, k=5)["chol"]).tolist()
 if sys.argv[3] == "nested":
     extra["nested"] = [float(make(c)(jnp.float32(1.0))) for c in (2.0, 3.0)]
 print(json.dumps({"traces": len(TRACES), "chol": np.asarray(out["chol"]).tolist(),
@@ -116,10 +122,12 @@ def test_traced_arguments_callbacks_and_closures_take_the_plain_jit_path(tmp_pat
     np.testing.assert_allclose(out["vmap"], [np.sin(np.arange(3.0))] * 2, rtol=0, atol=1e-6)
     out = _run(cache, mode="callback")
     assert out["cb"] == [0.0, 2.0, 4.0]
+    out = _run(cache, mode="broken")
+    np.testing.assert_allclose(out["broken"], _reference(5)[0], rtol=0, atol=1e-5)
     for _ in range(2):  # twice: a stored closure would give the first constant to both
         assert _run(cache, mode="nested")["nested"] == [2.0, 3.0]
     # only f's program is stored: the vmapped call is traced under jax.vmap, a program with a Python
-    # callback (a pointer into one process) is never written, nor is a closure's
+    # callback (a pointer into one process) is never written, nor is a closure's, nor one whose storing failed
     assert [n.split("-")[0] for n in _files(cache)] == ["f"]
 
 
