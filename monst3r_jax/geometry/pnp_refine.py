@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from monst3r_jax.geometry.rotation import rotvec_to_rotmat, skew
+from monst3r_jax.geometry.rotation import rodrigues_coefficients, rotvec_to_rotmat, skew
 
 __all__ = ["MaskIndex", "count_inliers", "inlier_mask", "mask_index", "refine_inliers_gn", "refine_pose",
            "refine_pose_gn", "sample_masked", "select_ranked"]
@@ -303,14 +303,8 @@ def _matmul3(A, B):
 
 
 def _rotate_left(omega, R):
-    """exp([omega]_x) R (Rodrigues, elementwise; same formula and small-angle series as
-    :func:`rotvec_to_rotmat`)."""
-    th2 = jnp.sum(omega * omega, axis=-1)
-    small = th2 < 1e-8
-    th2s = jnp.where(small, 1.0, th2)
-    th = jnp.sqrt(th2s)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    """exp([omega]_x) R (Rodrigues as :func:`rotvec_to_rotmat`, with elementwise products instead of matmuls)."""
+    a, b = rodrigues_coefficients(omega)
     KR = _matmul3(skew(omega), R)
     return R + a[..., None, None] * KR + b[..., None, None] * _matmul3(skew(omega), KR)
 

@@ -146,15 +146,22 @@ def skew(v) -> jnp.ndarray:
     return jnp.stack([jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1), jnp.stack([-y, x, o], -1)], axis=-2)
 
 
-def rotvec_to_rotmat(rv) -> jnp.ndarray:
-    """(..., 3) axis-angle -> (..., 3, 3) via Rodrigues; Taylor series below 1e-4 rad (finite grads at 0)."""
-    rv = _check_last(rv, 3, "rotvec_to_rotmat")
+def rodrigues_coefficients(rv):
+    """(sin t / t, (1 - cos t) / t^2) of (..., 3) axis-angle vectors (t = |rv|), each (...,), so that
+    exp([rv]_x) = I + a K + b K^2 with K = [rv]_x; Taylor series below 1e-4 rad (finite gradients at 0)."""
     th2 = jnp.sum(rv * rv, axis=-1)
     small = th2 < 1e-8
     th2s = jnp.where(small, 1.0, th2)
     th = jnp.sqrt(th2s)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)  # sin(t)/t
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)  # (1-cos t)/t^2
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    return a, b
+
+
+def rotvec_to_rotmat(rv) -> jnp.ndarray:
+    """(..., 3) axis-angle -> (..., 3, 3) via Rodrigues; Taylor series below 1e-4 rad (finite grads at 0)."""
+    rv = _check_last(rv, 3, "rotvec_to_rotmat")
+    a, b = rodrigues_coefficients(rv)
     K = skew(rv)
     eye = jnp.eye(3, dtype=rv.dtype)
     return eye + a[..., None, None] * K + b[..., None, None] * jnp.matmul(K, K, precision=HIGHEST)

@@ -23,15 +23,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from monst3r_jax.geometry.median import masked_median
+from monst3r_jax.geometry.rotation import safe_norm
 
 Array = jnp.ndarray
-
-
-def safe_norm(x: Array, axis: int = -1) -> Array:
-    """Euclidean norm with gradient 0 (not NaN) at x = 0, like torch."""
-    sq = jnp.sum(x * x, axis=axis)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 def _geotrf(T: Array, pts: Array) -> Array:
