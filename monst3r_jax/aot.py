@@ -11,14 +11,15 @@ Key: the function's module and name, its static arguments (``repr``), the tree s
 values (shape, dtype, weak type) of its other arguments, plus a salt over everything else the program can
 depend on: the source of every module of this package, the jax/jaxlib/numpy versions, the backend and device
 kind, the compiler options, ``XLA_FLAGS`` and the JAX settings that change tracing (x64, matmul precision,
-dtype promotion, PRNG). Any change gives a new file, which replaces the files of the same call from before the change.
+dtype promotion, PRNG). Any change gives a new file, which replaces the files of the same call from before
+the change.
 
 Active only while JAX's persistent cache is on (`jit.persistent_cache_enabled`; the CLI turns it on): the
 files go to ``<cache dir>/monst3r_exec``. Otherwise, and for calls it cannot key safely (traced arguments
 under ``jax.vmap``/``grad``, arrays on another device or sharded, static values without a stable ``repr``),
 the call is the plain jitted function; so is every call of a nested function or lambda (it may close over
 values no key sees): decorate module-level functions only. A program with a custom call other than LAPACK's
-(e.g. a Python callback, a pointer into one process) is compiled, run and not stored. The files are pickles
+(e.g. a Python callback, a pointer into one process) is compiled the usual way and not stored. The files are pickles
 holding machine code, trusted like JAX's own cache entries: they are written private to the user (mode 0600);
 do not point the cache at a folder others can write to. Loaded executables are kept per process until `clear_loaded`
 (called by `jit.release_programs`). A file that fails to load is replaced by a fresh compilation.
@@ -41,7 +42,14 @@ _LOADED: dict = {}  # (function id, key) -> jax.stages.Compiled
 _CONFIG_KEYS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
                 "jax_numpy_rank_promotion", "jax_default_prng_impl", "jax_threefry_partitionable")
 _ADDRESS = re.compile(r" at 0x[0-9a-f]+")
-_CUSTOM_CALL = re.compile(r'custom_call_target="([^"]+)"')
+_CUSTOM_CALL = re.compile(r'custom_call_target="([^"]+)"')  # in compiled HLO text
+_LOWERED_CUSTOM_CALL = re.compile(r"custom_call @([\w.$]+)")  # in StableHLO text
+
+
+def _storable(targets) -> bool:
+    """Only LAPACK custom calls can be registered in a loading process (`_register_custom_calls`); any other
+    (a Python callback: a pointer into one process) makes a program unloadable elsewhere."""
+    return all(t.startswith("lapack_") for t in targets)
 
 
 def _register_custom_calls() -> None:
@@ -193,9 +201,11 @@ class PersistentFunction:
                     return deserialize_and_load(payload, in_tree, out_tree)
             except Exception:  # truncated, from an incompatible build, ...: compile it again below
                 pass
-        compiled = _fresh_compile(self._make_jit().lower(**arguments))
-        targets = set(_CUSTOM_CALL.findall(compiled.as_text()))
-        if any(not t.startswith("lapack_") for t in targets):  # e.g. a host callback: not loadable elsewhere
+        lowered = self._make_jit().lower(**arguments)
+        if not _storable(_LOWERED_CUSTOM_CALL.findall(lowered.as_text())):  # e.g. a host callback
+            return lowered.compile()  # the usual path (JAX's cache), never stored
+        compiled = _fresh_compile(lowered)
+        if not _storable(_CUSTOM_CALL.findall(compiled.as_text())):  # one that XLA's own passes introduced
             return compiled
         try:
             payload, in_tree, out_tree = serialize(compiled)

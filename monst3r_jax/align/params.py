@@ -22,6 +22,7 @@ Freezing: a ``frozen`` pytree of the same structure with boolean leaves broadcas
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -89,17 +90,11 @@ def depths(params: AlignParams) -> jnp.ndarray:
     return jnp.exp(params.log_depth)
 
 
+@functools.partial(tuned_jit, tuned=False, persist=True)
 def decoded(params: AlignParams):
     """(c2w (N, 4, 4), K (N, 3, 3), focals (N,), depths (N, H, W)) in one program (eager, these are ~40 small
     ops, each looked up and loaded again in every new process)."""
-    return _decoded(params)
-
-
-def _decode_all(params: AlignParams):
     return cam_to_world(params), intrinsics(params), focal_values(params), depths(params)
-
-
-_decoded = tuned_jit(_decode_all, tuned=False, persist=True)
 
 
 def pw_scales(params: AlignParams, norm_pw_scale: bool = True) -> jnp.ndarray:
