@@ -37,6 +37,8 @@ import re
 
 import jax
 
+from monst3r_jax.utils import release_memory
+
 _FORMAT = 1
 _LOADED: dict = {}  # (function id, key) -> jax.stages.Compiled
 _CONFIG_KEYS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
@@ -198,7 +200,11 @@ class PersistentFunction:
                     fmt, in_tree, out_tree, payload = pickle.load(fh)
                 if fmt == _FORMAT:
                     _register_custom_calls()
-                    return deserialize_and_load(payload, in_tree, out_tree)
+                    loaded = deserialize_and_load(payload, in_tree, out_tree)
+                    # loading links the kernels on XLA's worker threads, whose malloc arenas keep the freed
+                    # link-time memory: the 3-group LM step held 143 MB after loading, 64 MB after this
+                    release_memory()
+                    return loaded
             except Exception:  # truncated, from an incompatible build, ...: compile it again below
                 pass
         lowered = self._make_jit().lower(**arguments)

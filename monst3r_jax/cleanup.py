@@ -18,22 +18,25 @@ def clean_pointcloud(conf: np.ndarray, K: np.ndarray, c2w: np.ndarray, depths: n
     res = np.array(conf, dtype=np.float32, copy=True)
     n, h, w = res.shape
     w2c = np.linalg.inv(np.asarray(c2w, np.float64))
+    K = np.asarray(K, np.float64)
+    # K [R | t] in one product: its third row is [R | t]'s (K's is (0, 0, 1)), so it also gives the depth in j
+    M = K @ w2c[:, :3, :3]  # (N, 3, 3)
+    b = np.einsum("nij,nj->ni", K, w2c[:, :3, 3])  # (N, 3)
     pts = np.asarray(pts3d, np.float64).reshape(n, -1, 3)
+    flat_depth, flat_conf = np.asarray(depths).reshape(n, -1), res.reshape(n, -1)  # views: res updates show
     for i in range(n):
+        ci = flat_conf[i]
         for j in range(n):
             if i == j:
                 continue
-            cam = pts[i] @ w2c[j, :3, :3].T + w2c[j, :3, 3]  # (P, 3) frame i's points in camera j
-            z = cam[:, 2]
+            uvz = pts[i] @ M[j].T + b[j]  # (P, 3): (u z, v z, z) of frame i's points in camera j
+            z = uvz[:, 2]
             with np.errstate(divide="ignore", invalid="ignore"):
-                uv = cam @ np.asarray(K[j], np.float64).T
-                u = np.round(uv[:, 0] / uv[:, 2])
-                v = np.round(uv[:, 1] / uv[:, 2])
-            inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            idx = np.flatnonzero(inside)
-            uj, vj = u[idx].astype(np.int64), v[idx].astype(np.int64)
-            ci = res[i].reshape(-1)
-            bad = (z[idx] < (1 - tol) * depths[j][vj, uj]) & (ci[idx] < res[j][vj, uj])
+                u = np.round(uvz[:, 0] / z)
+                v = np.round(uvz[:, 1] / z)
+            idx = np.flatnonzero((z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))
+            lin = (v[idx] * w + u[idx]).astype(np.intp)  # flat pixel index in j (1-D gathers are faster)
+            bad = (z[idx] < (1 - tol) * flat_depth[j][lin]) & (ci[idx] < flat_conf[j][lin])
             sel = idx[bad]
             ci[sel] = np.minimum(ci[sel], bad_conf)
     return res

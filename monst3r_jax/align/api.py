@@ -167,14 +167,15 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     timings["solve"] = time.perf_counter() - t
     init_masks = dynamic_masks
     if self_masks and update_masks and not parity:
-        # the solver's programs are dropped around the mask update (the re-solve reloads them, ~1 s on
-        # room_orbit): the mask update's own programs would otherwise stack on them (878 vs 790 MB peak)
-        _release(cfg)
+        # the solver's programs stay loaded for the re-solve (reloading the LM step took 0.6 s): with the
+        # confidences shared instead of copied as logs (AlignData) the mask update's programs fit beside them
+        # (room_orbit peak 721 MB, in the mask update)
+        release_memory()
         t = time.perf_counter()
         dynamic_masks = _global_mask_update(params, pairs, cfg, init_masks)
         timings["mask_update"] = time.perf_counter() - t
         if resolve_masks:
-            _release(cfg)
+            release_memory()
             t = time.perf_counter()
             data = data._replace(static=jnp.asarray(~dynamic_masks))  # only the static mask changes
             params, hist = solve(params, data)

@@ -2,7 +2,7 @@
 
 ``aligned_params(params0, data, cfg, lm)`` runs :func:`lm.solve_lm` and returns its optimum ``p*`` as a
 function of ``data`` that ``jax.grad`` / ``jax.vjp`` can differentiate (w.r.t. ``pred_i``, ``pred_j``,
-``w_i``, ``w_j`` and, when present, ``flow_ij`` / ``flow_ji``). The solve itself is not differentiated
+``conf_i``, ``conf_j`` and, when present, ``flow_ij`` / ``flow_ji``). The solve itself is not differentiated
 (it is a Python loop with host-side acceptance tests): the gradient comes from the implicit function
 theorem at the optimum.
 
@@ -89,7 +89,7 @@ from monst3r_jax.align.lm_blocks import n_cams, retract
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
 
-DIFF_FIELDS = ("pred_i", "pred_j", "w_i", "w_j", "flow_ij", "flow_ji")
+DIFF_FIELDS = ("pred_i", "pred_j", "conf_i", "conf_j", "flow_ij", "flow_ji")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -427,9 +427,9 @@ def nonsmooth_margins(p: AlignParams, data: AlignData, cfg: AlignConfig) -> dict
     def edge(k):  # one edge at a time: no (E, H, W, 3) temporaries
         big = jnp.asarray(jnp.inf, world.dtype)
         out = []
-        for fr, pred, wt in ((data.ei, data.pred_i, data.w_i), (data.ej, data.pred_j, data.w_j)):
+        for fr, pred, conf in ((data.ei, data.pred_i, data.conf_i), (data.ej, data.pred_j, data.conf_j)):
             r = jnp.linalg.norm(world[fr[k]] - transform_points(P[k], pred[k]), axis=-1)
-            out.append(jnp.min(jnp.where(wt[k] > 0, r, big)))
+            out.append(jnp.min(jnp.where(conf[k] > 1, r, big)))  # weight ln conf > 0
         return jnp.minimum(*out)
 
     align = float(jnp.min(jax.lax.map(edge, jnp.arange(e))))

@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm_blocks import FlowLin, Tables, build_tables, decode, retract
+from monst3r_jax.align.lm_blocks import FlowLin, Tables, build_tables, decode, occurrence_groups, retract
 from monst3r_jax.align.lm_schur import lm_direction
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
@@ -85,6 +85,10 @@ class LMConfig:
     # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries
     # (~1.5 KB per band pixel and occurrence slot); the step does not depend on it (up to float summation order)
     tile_pixels: int | None = 8192
+    # frames scanned in up to this many groups by occurrence count, each with only the slots it needs
+    # (lm_blocks.occurrence_groups; 1 = one scan with the largest count for every frame)
+    # (room_orbit LM step, side by side: 3.44 s with one group, 2.87 s with 2, 2.54 s with 3)
+    max_groups: int = 3
 
 
 @tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU, persist=True)
@@ -104,9 +108,10 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     return held, total, flow, kept, terms
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile"), extra_cpu_options=_LM_CPU, persist=True)
+@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile", "groups"), extra_cpu_options=_LM_CPU,
+           persist=True)
 def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated, kept,
-          max_dl=None, tile=None):
+          max_dl=None, tile=None, groups=None):
     """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays;
     ``kept`` (2,): the flow normalisers at ``params`` (from `_evaluate`)."""
     pose_fixed, depth_fixed, focal_fixed = fixed
@@ -117,7 +122,7 @@ def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fix
         fl = FlowLin(scale=jnp.where(gated, 0.0, scale).astype(params.log_depth.dtype), pxl_thre=cfg.pxl_thre)
     dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, cfg.temporal_smoothing_weight,
                                        cfg.translation_weight, eps, pose_fixed, max_dl, tile, depth_fixed,
-                                       focal_fixed, cfg.norm_pw_scale)
+                                       focal_fixed, cfg.norm_pw_scale, groups)
     trial = retract(params, dc, dl, pose_fixed, cfg.norm_pw_scale)
     trial = trial._replace(focals=jnp.where(focal_fixed, params.focals, trial.focals))
     return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl))
@@ -171,6 +176,7 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     pose_fixed = frozen if frozen.any() else np.arange(n) == fixed
     fixed_arrays = (jnp.asarray(pose_fixed), jnp.asarray(frozen), jnp.asarray(bool(freeze_focal)))
     tab = build_tables(data.ei, data.ej, data.valid)
+    groups = occurrence_groups(data.ei, data.ej, data.valid, lm.max_groups) if lm.max_groups > 1 else None
     max_iters = lm.max_iters if max_iters is None else int(max_iters)
     dt = params.log_depth.dtype
     eps = jnp.asarray(lm.eps, dt)
@@ -191,7 +197,7 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     t0 = time.perf_counter()
     for it in range(max_iters):
         trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed_arrays, eps,
-                                       jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels)
+                                       jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels, groups)
         new, new_off, new_fv, new_kept, new_terms = evaluate(trial, gated)
         pred = float(pred)
         rho = (cur - new) / pred if pred > 0 else -1.0

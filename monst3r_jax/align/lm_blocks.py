@@ -30,6 +30,7 @@ With these weights 1/2 sum w ||r||^2 has the same gradient as the objective (tim
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -149,6 +150,55 @@ def pixel_coords(w, dtype, rows):
     return (q % w).astype(dtype), (r0 + q // w).astype(dtype)
 
 
+def occurrence_groups(ei, ej, valid, max_groups: int = 2, min_gain: float = 0.05) -> tuple | None:
+    """Frames grouped by their number of occurrences, for `lm_schur.lm_direction`'s ``groups``.
+
+    Every frame is computed with D slots (the largest count; `Tables`), the padding slots masked. On a
+    sliding-window graph the end frames have about half as many pairs as the middle ones (room_orbit: 10-20
+    of 20, 21 % of the slots are padding); scanning each group with its own slot count removes most of that
+    work. Returns ``((D_g, U_g, frames_g), ...)`` (slots, distinct other frames, frame indices): the cheapest
+    split into at most ``max_groups`` groups, a group added only while it saves at least ``min_gain`` of the
+    cost (each is one more scan body to compile), or None for one group (the plain scan)."""
+    ei, ej, valid = (np.asarray(a) for a in (ei, ej, valid))
+    ne = int(valid.sum())
+    ei, ej = ei[:ne], ej[:ne]
+    n = int(max(ei.max(), ej.max())) + 1
+    count = np.bincount(np.concatenate([ei, ej]), minlength=n)
+    others = [set() for _ in range(n)]
+    for a, b in zip(ei.tolist(), ej.tolist()):
+        others[a].add(b)
+        others[b].add(a)
+    levels = sorted(set(count.tolist()))
+
+    # cost of a group: frames x D^2. The step time grows faster than the slots: the cross block has ~10 D rows
+    # (its Schur product ~D^2) and the per-band temporaries outgrow the caches (room_orbit, side by side: 1, 2
+    # and 3 groups = 480, 420 and 400 slots took 3.44, 2.87 and 2.54 s per step)
+    def split(k):  # (cost, group tops) of the best split into k groups: group g holds counts in (top_g-1, top_g]
+        out = None
+        for cuts in itertools.combinations(levels[:-1], k - 1):
+            tops = list(cuts) + [levels[-1]]
+            cost = sum(int(np.sum((count <= t) & (count > lo))) * t * t for lo, t in zip([-1] + tops[:-1], tops))
+            if out is None or cost < out[0]:
+                out = (cost, tops)
+        return out
+
+    best = split(1)
+    for k in range(2, min(max_groups, len(levels)) + 1):
+        cand = split(k)
+        if cand[0] > (1.0 - min_gain) * best[0]:
+            break  # one more group would save too little
+        best = cand
+    if len(best[1]) == 1:
+        return None
+    groups, lo = [], -1
+    for t in best[1]:
+        frames = tuple(int(f) for f in np.flatnonzero((count <= t) & (count > lo)))
+        lo = t
+        if frames:
+            groups.append((t, max(len(others[f]) for f in frames), frames))
+    return tuple(groups)
+
+
 def row_tile(h: int, w: int, target_pixels: int | None) -> int:
     """Rows per pixel tile: the largest divisor of h whose band has at most ``target_pixels`` pixels (>= 1 row).
     Every LM quantity is a sum over pixels or per pixel, so tiles only bound the live per-pixel temporaries."""
@@ -246,8 +296,8 @@ def align_lin(n, ld, st: LinState, data: AlignData, tab: Tables, eps, rows=None)
     e, v, ok = tab.e[n], tab.v[n], tab.ok[n]
     x = jnp.where((v == 0)[:, None, None], take_rows(data.pred_i, e, 1, rows).reshape(-1, p, 3),
                   take_rows(data.pred_j, e, 1, rows).reshape(-1, p, 3))
-    c = jnp.where((v == 0)[:, None], take_rows(data.w_i, e, 1, rows).reshape(-1, p),
-                  take_rows(data.w_j, e, 1, rows).reshape(-1, p)) * ok[:, None]
+    c = jnp.log(jnp.where((v == 0)[:, None], take_rows(data.conf_i, e, 1, rows).reshape(-1, p),
+                          take_rows(data.conf_j, e, 1, rows).reshape(-1, p))) * ok[:, None]
     # NB: a broadcast multiply-sum here gave different float32 steps on the fixture (kept as einsum)
     b = st.ps[e][:, None, None] * jnp.einsum("dij,dpj->dip", st.pR[e], x)  # (D, 3, P)
     r = X.T[None] - b - st.pu[e][:, :, None]

@@ -74,8 +74,8 @@ def irls_weights(params: AlignParams, data: AlignData, cfg: AlignConfig, with_fl
         return 1.0 / jnp.maximum(jnp.sqrt(jnp.sum(v * v, -1)), eps)
 
     wt = cfg.temporal_smoothing_weight
-    out = {"align_i": data.w_i[:e] * inv_norm(r["align_i"]) / data.area,
-           "align_j": data.w_j[:e] * inv_norm(r["align_j"]) / data.area,
+    out = {"align_i": jnp.log(data.conf_i[:e]) * inv_norm(r["align_i"]) / data.area,
+           "align_j": jnp.log(data.conf_j[:e]) * inv_norm(r["align_j"]) / data.area,
            "rr": wt * inv_norm(r["rr"]), "rt": wt * cfg.translation_weight * inv_norm(r["rt"])}
     if with_flow:
         hub, mean_loss, n_kept = {}, [], []

@@ -21,6 +21,8 @@ of a frame pair (``Tables.uo``); all per-pixel arrays are pixel-last, so contrac
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -155,7 +157,8 @@ def _inv_damped(Hdd, lam):
 
 def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, lam,
                  w_t: float, tw: float, eps, pose_fixed, max_dl: float | None = None,
-                 tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None, norm_pw_scale: bool = True):
+                 tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None, norm_pw_scale: bool = True,
+                 groups: tuple | None = None):
     """Solve the damped IRLS-GN system. Returns (dc_raw (K,), dl (N,H,W), pred (model decrease x A),
     value (IRLS model value x A at the current iterate)).
 
@@ -174,7 +177,11 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
 
     ``tile_pixels``: both scans run over (frame, row band) with at most this many pixels per band (every
     quantity is per pixel or a sum over pixels, so the result does not depend on it); it bounds the live
-    per-pixel temporaries, i.e. the solver's peak memory beyond the data. None = whole frames."""
+    per-pixel temporaries, i.e. the solver's peak memory beyond the data. None = whole frames.
+
+    ``groups`` (`occurrence_groups`, static): frames scanned together with only as many occurrence slots as
+    the group needs (frames at the ends of a sliding-window graph have far fewer pairs than D); the step is
+    the same up to float summation order. None = one scan over every frame with D slots."""
     N, h, w = params.log_depth.shape
     E = params.pw_poses.shape[0]
     K = n_cams(N, E)
@@ -182,18 +189,26 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     hr = row_tile(h, w, tile_pixels)
     nt = h // hr
     ld = params.log_depth.reshape(N * nt, hr * w)  # row bands of each frame, frame-major
-    fr = jnp.repeat(jnp.arange(N), nt)
-    r0 = jnp.tile(jnp.arange(nt) * hr, N)
     A = data.area.astype(dt)
     dfix = jnp.zeros(N, bool) if depth_fixed is None else jnp.asarray(depth_fixed, bool)
+    if groups is None:
+        groups = ((tab.e.shape[1], tab.uo.shape[1], tuple(range(N))),)
+    # per group: its slot-sliced tables and scan inputs (frame, first row, band index)
+    scans = []
+    for d_g, u_g, frames in groups:
+        tg = tab._replace(e=tab.e[:, :d_g], v=tab.v[:, :d_g], o=tab.o[:, :d_g], ok=tab.ok[:, :d_g],
+                          slot=tab.slot[:, :d_g], uo=tab.uo[:, :u_g])
+        fr = jnp.repeat(jnp.asarray(frames, jnp.int32), nt)
+        band = jnp.asarray([f * nt + b for f in frames for b in range(nt)], jnp.int32)
+        scans.append((tg, (fr, jnp.tile(jnp.arange(nt) * hr, len(frames)), band)))
 
     def inv_hdd(Hdd, n):  # frozen depths: nothing to eliminate
         return jnp.where(dfix[n], 0.0, _inv_damped(Hdd, lam))
 
-    def body(carry, x):
+    def body(tg, carry, x):
         Hcc, gc, Ss, rs, val = carry
         n, r, k = x
-        Hdd, gd, Bt, idxB, blocks, v = _frame_system(n, ld[k], st, data, tab, fl, eps, (r, hr))
+        Hdd, gd, Bt, idxB, blocks, v = _frame_system(n, ld[k], st, data, tg, fl, eps, (r, hr))
         Hcc, gc = _scatter(Hcc, gc, blocks)
         Bi = Bt * inv_hdd(Hdd, n)[None]
         Ss = Ss.at[idxB[:, None], idxB[None, :]].add(Bi @ Bt.T)
@@ -202,8 +217,10 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
 
     z = jnp.zeros((K, K), dt)
     zk = jnp.zeros((K,), dt)
-    xs = (fr, r0, jnp.arange(N * nt))
-    (Hcc, gc, Ss, rs, value), _ = jax.lax.scan(body, (z, zk, z, zk, jnp.zeros((), dt)), xs)
+    carry = (z, zk, z, zk, jnp.zeros((), dt))
+    for tg, xs in scans:
+        carry, _ = jax.lax.scan(functools.partial(body, tg), carry, xs)
+    Hcc, gc, Ss, rs, value = carry
     Ht, gt, vt = temporal_blocks(st, A * w_t, tw, eps)
     tidx = jnp.concatenate([6 * jnp.arange(N - 1)[:, None] + jnp.arange(6),
                             6 * jnp.arange(1, N)[:, None] + jnp.arange(6)], -1)
@@ -240,20 +257,28 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     dc = -jax.scipy.linalg.cho_solve((L, True), rhs)
     dc_eff = proj_vec(dc)
 
-    def back(carry, x):
+    def back(tg, carry, x):
         gdl, ddl = carry
         n, r, k = x
         if _BACKSUB_MATRIX_FREE:
-            Hdd, gd, bdc = _frame_backsub(n, ld[k], st, data, tab, fl, eps, dc_eff, (r, hr))
+            Hdd, gd, bdc = _frame_backsub(n, ld[k], st, data, tg, fl, eps, dc_eff, (r, hr))
         else:
-            Hdd, gd, Bt, idxB, _, _ = _frame_system(n, ld[k], st, data, tab, fl, eps, (r, hr))
+            Hdd, gd, Bt, idxB, _, _ = _frame_system(n, ld[k], st, data, tg, fl, eps, (r, hr))
             bdc = dc_eff[idxB] @ Bt
         dl = -inv_hdd(Hdd, n) * (gd + bdc)
         if max_dl is not None:
             dl = jnp.clip(dl, -max_dl, max_dl)
         return (gdl + jnp.sum(gd * dl), ddl + jnp.sum(Hdd * dl * dl)), dl
 
-    (gdl, ddl), dl = jax.lax.scan(back, (jnp.zeros((), dt), jnp.zeros((), dt)), xs)
+    carry, dls, order = (jnp.zeros((), dt), jnp.zeros((), dt)), [], []
+    for tg, xs in scans:
+        carry, dl_g = jax.lax.scan(functools.partial(back, tg), carry, xs)
+        dls.append(dl_g)
+        order.append(xs[2])
+    gdl, ddl = carry
+    dl = jnp.concatenate(dls) if len(dls) > 1 else dls[0]
+    if len(dls) > 1:  # bands back in frame-major order
+        dl = dl[jnp.argsort(jnp.concatenate(order))]
     gdelta = jnp.dot(g_raw, dc) + gdl
     pred = -0.5 * gdelta + 0.5 * lam * (jnp.sum(Dc * dc * dc) + ddl)
     return dc, dl.reshape(N, h, w), pred, value

@@ -38,7 +38,7 @@ from monst3r_jax.geometry.camera import depth_to_points, transform_points
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.robust import masked_smooth_l1_parts
 from monst3r_jax.geometry.rotation import safe_norm
-from monst3r_jax.utils import aligned_empty, to_device_shared
+from monst3r_jax.utils import to_device_shared
 
 
 class AlignData(NamedTuple):
@@ -50,8 +50,10 @@ class AlignData(NamedTuple):
     ej: jnp.ndarray  # (Ep,) int32 second frame
     pred_i: jnp.ndarray  # (E, H, W, 3) frame i in the pair frame
     pred_j: jnp.ndarray  # (E, H, W, 3) frame j in the pair frame
-    w_i: jnp.ndarray  # (E, H, W) ln conf1
-    w_j: jnp.ndarray  # (E, H, W) ln conf2
+    # raw confidences, shared with the pairs' arrays; the alignment weights are their logs, taken where they are
+    # used (a stored ln-conf copy cost 53 MB of the room_orbit peak for a few ms of logs per pass)
+    conf_i: jnp.ndarray  # (E, H, W) conf1
+    conf_j: jnp.ndarray  # (E, H, W) conf2
     valid: jnp.ndarray  # (Ep,) bool, False on padding
     area: jnp.ndarray  # () float32, E * H * W of the real edges
     static: jnp.ndarray  # (N, H, W) bool, True = static pixel (flow term uses it)
@@ -73,10 +75,6 @@ def make_align_data(pairs: PairsData, cfg: AlignConfig, dynamic_masks=None) -> A
         a = np.asarray(a)
         return jnp.asarray(np.concatenate([a, np.full((pad,) + a.shape[1:], fill, a.dtype)]))
 
-    def log_conf(conf):
-        conf = np.asarray(conf)
-        return to_device_shared(np.log(conf, out=aligned_empty(conf.shape, conf.dtype)))
-
     dyn = pairs.dynamic_masks if dynamic_masks is None else np.asarray(dynamic_masks, bool)
     if dyn is None:
         dyn = np.zeros((n, h, w), bool)
@@ -88,7 +86,7 @@ def make_align_data(pairs: PairsData, cfg: AlignConfig, dynamic_masks=None) -> A
     return AlignData(
         ei=padded(pairs.edges[:, 0]), ej=padded(pairs.edges[:, 1]),
         pred_i=to_device_shared(pairs.pts1), pred_j=to_device_shared(pairs.pts2),
-        w_i=log_conf(pairs.conf1), w_j=log_conf(pairs.conf2),
+        conf_i=to_device_shared(pairs.conf1), conf_j=to_device_shared(pairs.conf2),
         valid=padded(np.ones(e, bool), False), area=jnp.float32(e * h * w),
         static=jnp.asarray(~dyn), **flows)
 
@@ -131,7 +129,7 @@ def _terms(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bo
     @jax.checkpoint
     def chunk(x):
         r, v = x["rows"], x["valid"][:, None, None]
-        wi, wj = jnp.where(v, data.w_i[r], 0.0), jnp.where(v, data.w_j[r], 0.0)
+        wi, wj = jnp.where(v, jnp.log(data.conf_i[r]), 0.0), jnp.where(v, jnp.log(data.conf_j[r]), 0.0)
         ai = jnp.sum(wi * safe_norm(world[x["ei"]] - transform_points(x["P"], data.pred_i[r])))
         aj = jnp.sum(wj * safe_norm(world[x["ej"]] - transform_points(x["P"], data.pred_j[r])))
         out = [ai, aj]

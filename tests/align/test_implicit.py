@@ -94,7 +94,7 @@ def test_implicit_vjp_matches_finite_differences_of_the_resolve(setup):
 
         rng = np.random.default_rng(0)
         wd = jnp.asarray(rng.standard_normal(p.log_depth.shape))
-        fields = ("pred_i", "pred_j", "w_i", "flow_ij")
+        fields = ("pred_i", "pred_j", "conf_i", "flow_ij")
 
         def loss(*vals):
             q = aligned_params(p, data._replace(**dict(zip(fields, vals))), CFG, LM)
@@ -148,11 +148,12 @@ def test_implicit_attach_under_jit_equals_eager(setup):
     with enable_x64():
         wd = jnp.asarray(np.random.default_rng(2).standard_normal(p.log_depth.shape))
 
-        def loss(w_j):
-            return _scalar(implicit_attach(p, data._replace(w_j=w_j), CFG, fixed_frame=info["fixed_frame"]), wd)
+        def loss(conf_j):
+            return _scalar(implicit_attach(p, data._replace(conf_j=conf_j), CFG, fixed_frame=info["fixed_frame"]),
+                           wd)
 
-        g_eager = jax.grad(loss)(data.w_j)
-        v, g_jit = jax.jit(jax.value_and_grad(loss))(data.w_j)
+        g_eager = jax.grad(loss)(data.conf_j)
+        v, g_jit = jax.jit(jax.value_and_grad(loss))(data.conf_j)
         np.testing.assert_allclose(float(v), float(_scalar(p, wd)), rtol=1e-12)
         scale = float(jnp.abs(g_eager).max())
         assert scale > 0

@@ -56,8 +56,8 @@ def _residuals(z, params, data, fixed):
 def _weights(res, data, kept, A):
     ri, rj, fi, fj, rr, rt = res
     e = ri.shape[0]
-    wa = data.w_i[:e] / jnp.maximum(jnp.linalg.norm(ri, axis=-1), EPS)
-    wb = data.w_j[:e] / jnp.maximum(jnp.linalg.norm(rj, axis=-1), EPS)
+    wa = jnp.log(data.conf_i[:e]) / jnp.maximum(jnp.linalg.norm(ri, axis=-1), EPS)
+    wb = jnp.log(data.conf_j[:e]) / jnp.maximum(jnp.linalg.norm(rj, axis=-1), EPS)
 
     def hub(d, cnt):
         ad = jnp.abs(d)
