@@ -25,6 +25,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from monst3r_jax.align.lm_blocks import (
     ALIGN_C,
@@ -198,9 +199,8 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     for d_g, u_g, frames in groups:
         tg = tab._replace(e=tab.e[:, :d_g], v=tab.v[:, :d_g], o=tab.o[:, :d_g], ok=tab.ok[:, :d_g],
                           slot=tab.slot[:, :d_g], uo=tab.uo[:, :u_g])
-        fr = jnp.repeat(jnp.asarray(frames, jnp.int32), nt)
-        band = jnp.asarray([f * nt + b for f in frames for b in range(nt)], jnp.int32)
-        scans.append((tg, (fr, jnp.tile(jnp.arange(nt) * hr, len(frames)), band)))
+        band = np.asarray([f * nt + b for f in frames for b in range(nt)], np.int32)  # (bands,) frame-major
+        scans.append((tg, (jnp.asarray(band // nt), jnp.asarray((band % nt) * hr), jnp.asarray(band))))
 
     def inv_hdd(Hdd, n):  # frozen depths: nothing to eliminate
         return jnp.where(dfix[n], 0.0, _inv_damped(Hdd, lam))
@@ -270,15 +270,15 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
             dl = jnp.clip(dl, -max_dl, max_dl)
         return (gdl + jnp.sum(gd * dl), ddl + jnp.sum(Hdd * dl * dl)), dl
 
-    carry, dls, order = (jnp.zeros((), dt), jnp.zeros((), dt)), [], []
+    carry, dls = (jnp.zeros((), dt), jnp.zeros((), dt)), []
     for tg, xs in scans:
         carry, dl_g = jax.lax.scan(functools.partial(back, tg), carry, xs)
         dls.append(dl_g)
-        order.append(xs[2])
     gdl, ddl = carry
-    dl = jnp.concatenate(dls) if len(dls) > 1 else dls[0]
-    if len(dls) > 1:  # bands back in frame-major order
-        dl = dl[jnp.argsort(jnp.concatenate(order))]
+    dl = dls[0]
+    if len(dls) > 1:  # the groups' bands back in frame-major order (a static permutation)
+        order = np.argsort([f * nt + b for _, _, frames in groups for f in frames for b in range(nt)])
+        dl = jnp.concatenate(dls)[order]
     gdelta = jnp.dot(g_raw, dc) + gdl
     pred = -0.5 * gdelta + 0.5 * lam * (jnp.sum(Dc * dc * dc) + ddl)
     return dc, dl.reshape(N, h, w), pred, value
