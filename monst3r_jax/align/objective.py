@@ -64,7 +64,7 @@ class AlignData(NamedTuple):
 def make_align_data(pairs: PairsData, cfg: AlignConfig, dynamic_masks=None) -> AlignData:
     """Device arrays for the objective; ``dynamic_masks`` (N, H, W) overrides ``pairs.dynamic_masks``.
 
-    On the CPU the point maps and flows share memory with ``pairs``' arrays (no copy when they are
+    On the CPU the point maps, confidences and flows share memory with ``pairs``' arrays (no copy when they are
     64-byte aligned, as `load_pairs` returns them): do not modify those arrays while ``AlignData`` lives."""
     e, c = pairs.n_edges, cfg.chunk_size
     ep = -(-e // c) * c
