@@ -86,8 +86,8 @@ class LMConfig:
     # (~1.5 KB per band pixel and occurrence slot); the step does not depend on it (up to float summation order)
     tile_pixels: int | None = 8192
     # frames scanned in up to this many groups by occurrence count, each with only the slots it needs
-    # (lm_blocks.occurrence_groups; 1 = one scan with the largest count for every frame)
-    # (room_orbit LM step, side by side: 3.44 s with one group, 2.87 s with 2, 2.54 s with 3)
+    # (lm_blocks.occurrence_groups; 1 = one scan with the largest count for every frame). room_orbit LM step,
+    # side by side: 3.44 s with one group, 2.87 s with 2, 2.54 s with 3
     max_groups: int = 3
 
 
@@ -176,7 +176,7 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     pose_fixed = frozen if frozen.any() else np.arange(n) == fixed
     fixed_arrays = (jnp.asarray(pose_fixed), jnp.asarray(frozen), jnp.asarray(bool(freeze_focal)))
     tab = build_tables(data.ei, data.ej, data.valid)
-    groups = occurrence_groups(data.ei, data.ej, data.valid, lm.max_groups) if lm.max_groups > 1 else None
+    groups = occurrence_groups(tab, lm.max_groups) if lm.max_groups > 1 else None
     max_iters = lm.max_iters if max_iters is None else int(max_iters)
     dt = params.log_depth.dtype
     eps = jnp.asarray(lm.eps, dt)

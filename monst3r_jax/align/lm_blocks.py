@@ -150,7 +150,7 @@ def pixel_coords(w, dtype, rows):
     return (q % w).astype(dtype), (r0 + q // w).astype(dtype)
 
 
-def occurrence_groups(ei, ej, valid, max_groups: int = 2, min_gain: float = 0.05) -> tuple | None:
+def occurrence_groups(tab: Tables, max_groups: int = 2, min_gain: float = 0.05) -> tuple | None:
     """Frames grouped by their number of occurrences, for `lm_schur.lm_direction`'s ``groups``.
 
     Every frame is computed with D slots (the largest count; `Tables`), the padding slots masked. On a
@@ -159,15 +159,9 @@ def occurrence_groups(ei, ej, valid, max_groups: int = 2, min_gain: float = 0.05
     work. Returns ``((D_g, U_g, frames_g), ...)`` (slots, distinct other frames, frame indices): the cheapest
     split into at most ``max_groups`` groups, a group added only while it saves at least ``min_gain`` of the
     cost (each is one more scan body to compile), or None for one group (the plain scan)."""
-    ei, ej, valid = (np.asarray(a) for a in (ei, ej, valid))
-    ne = int(valid.sum())
-    ei, ej = ei[:ne], ej[:ne]
-    n = int(max(ei.max(), ej.max())) + 1
-    count = np.bincount(np.concatenate([ei, ej]), minlength=n)
-    others = [set() for _ in range(n)]
-    for a, b in zip(ei.tolist(), ej.tolist()):
-        others[a].add(b)
-        others[b].add(a)
+    ok, slot = np.asarray(tab.ok), np.asarray(tab.slot)
+    count = ok.sum(1)  # (N,) occurrences per frame (the real slots come first in each row)
+    others = np.where(ok, slot, -1).max(1) + 1  # (N,) distinct other frames (slot = index into uo)
     levels = sorted(set(count.tolist()))
 
     # cost of a group: frames x D^2. The step time grows faster than the slots: the cross block has ~10 D rows
@@ -191,11 +185,10 @@ def occurrence_groups(ei, ej, valid, max_groups: int = 2, min_gain: float = 0.05
     if len(best[1]) == 1:
         return None
     groups, lo = [], -1
-    for t in best[1]:
-        frames = tuple(int(f) for f in np.flatnonzero((count <= t) & (count > lo)))
+    for t in best[1]:  # every top is a frame's count: no group is empty
+        sel = (count <= t) & (count > lo)
+        groups.append((int(t), int(others[sel].max()), tuple(int(f) for f in np.flatnonzero(sel))))
         lo = t
-        if frames:
-            groups.append((t, max(len(others[f]) for f in frames), frames))
     return tuple(groups)
 
 

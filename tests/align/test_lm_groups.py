@@ -30,10 +30,10 @@ def test_groups_partition_the_frames_by_occurrence_count():
     n = 24
     e = _window_edges(n, 5)  # counts 2 * (number of neighbours within 5): 10 at the ends, 20 in the middle
     count = np.bincount(e.ravel(), minlength=n)
-    valid = np.ones(len(e), bool)
-    assert occurrence_groups(e[:, 0], e[:, 1], valid, max_groups=1) is None
+    tab = build_tables(e[:, 0], e[:, 1], np.ones(len(e), bool))
+    assert occurrence_groups(tab, max_groups=1) is None
     for g in (2, 3):
-        groups = occurrence_groups(e[:, 0], e[:, 1], valid, max_groups=g, min_gain=0.0)
+        groups = occurrence_groups(tab, max_groups=g, min_gain=0.0)
         assert len(groups) == g
         frames = np.concatenate([np.asarray(f) for _, _, f in groups])
         assert sorted(frames.tolist()) == list(range(n))  # each frame exactly once
@@ -42,12 +42,12 @@ def test_groups_partition_the_frames_by_occurrence_count():
             assert u == d // 2  # symmetric edge set: each other frame twice
         assert [d for d, _, _ in groups] == sorted(d for d, _, _ in groups)
     # cost frames x D^2 (8376 for this split; 8448 and 8576 for cuts at 16 and 12)
-    two = occurrence_groups(e[:, 0], e[:, 1], valid, max_groups=2)
+    two = occurrence_groups(tab, max_groups=2)
     assert [d for d, _, _ in two] == [14, 20]
     assert two[0][2] == (0, 1, 2, 21, 22, 23)  # counts 10, 12, 14 at each end
     # a complete graph: every frame has the same count, nothing to group
     full = _window_edges(6, 6)
-    assert occurrence_groups(full[:, 0], full[:, 1], np.ones(len(full), bool), max_groups=3) is None
+    assert occurrence_groups(build_tables(full[:, 0], full[:, 1], np.ones(len(full), bool)), max_groups=3) is None
 
 
 def test_grouped_step_equals_one_scan_step():
@@ -67,7 +67,7 @@ def test_grouped_step_equals_one_scan_step():
         kept = jnp.stack([terms["flow_kept_i"], terms["flow_kept_j"]])
         fl = FlowLin(scale=float(data.area) * CFG.flow_loss_weight / kept, pxl_thre=CFG.pxl_thre)
         tab = build_tables(data.ei, data.ej, data.valid)
-        groups = occurrence_groups(data.ei, data.ej, data.valid, max_groups=3, min_gain=0.0)
+        groups = occurrence_groups(tab, max_groups=3, min_gain=0.0)
         assert [d for d, _, _ in groups] == [4, 6, 8]
         step = jax.jit(lm_direction, static_argnums=(6, 7, 10, 11, 14, 15))
         # row bands (3 per frame: the bands of the groups are put back in frame order) and a frozen frame
