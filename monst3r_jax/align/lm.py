@@ -82,13 +82,20 @@ class LMConfig:
     rtol: float = 1e-2
     max_depth_step: float | None = 1.0  # per-pixel trust region on the log-depth step (lm_schur.lm_direction)
     max_rejects: int = 5  # stop after this many consecutive rejected steps (round-off floor reached)
-    # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries
-    # (~1.5 KB per band pixel and occurrence slot); the step does not depend on it (up to float summation order)
-    tile_pixels: int | None = 8192
+    # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries; the
+    # step does not depend on it (up to float summation order). room_orbit (144 x 256, 20 slots), stride 2:
+    # 39 / 79 / 134 MB of step temporaries at 8192 / 18432 / 36864 (3 / 2 / 1 bands per frame), and the step
+    # ~20 % faster at 18432 than at 8192 (fewer, larger kernels), no faster per whole frame
+    tile_pixels: int | None = 18432
     # frames scanned in up to this many groups by occurrence count, each with only the slots it needs
     # (lm_blocks.occurrence_groups; 1 = one scan with the largest count for every frame). room_orbit LM step,
     # side by side: 3.44 s with one group, 2.87 s with 2, 2.54 s with 3
     max_groups: int = 3
+    # camera Hessian from every hessian_stride-th pixel row and column (lm_schur.lm_direction ``stride``: an
+    # inexact-Newton step with the exact gradient, depth back-substitution and model decrease; 1 = the exact
+    # GN step). room_orbit step, side by side: 3.2-3.9 s at 1, 2.6-2.8 s at 2, 2.3-2.5 s at 3; the three bench
+    # scenes' iterations, ATE and AbsRel unchanged at 2 (BENCHMARKS.md, session 9)
+    hessian_stride: int = 2
 
 
 @tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU, persist=True)
@@ -108,10 +115,10 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     return held, total, flow, kept, terms
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile", "groups"), extra_cpu_options=_LM_CPU,
+@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile", "groups", "stride"), extra_cpu_options=_LM_CPU,
            persist=True)
 def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated, kept,
-          max_dl=None, tile=None, groups=None):
+          max_dl=None, tile=None, groups=None, stride=1):
     """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays;
     ``kept`` (2,): the flow normalisers at ``params`` (from `_evaluate`)."""
     pose_fixed, depth_fixed, focal_fixed = fixed
@@ -122,7 +129,7 @@ def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fix
         fl = FlowLin(scale=jnp.where(gated, 0.0, scale).astype(params.log_depth.dtype), pxl_thre=cfg.pxl_thre)
     dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, cfg.temporal_smoothing_weight,
                                        cfg.translation_weight, eps, pose_fixed, max_dl, tile, depth_fixed,
-                                       focal_fixed, cfg.norm_pw_scale, groups)
+                                       focal_fixed, cfg.norm_pw_scale, groups, stride)
     trial = retract(params, dc, dl, pose_fixed, cfg.norm_pw_scale)
     trial = trial._replace(focals=jnp.where(focal_fixed, params.focals, trial.focals))
     return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl))
@@ -197,7 +204,8 @@ def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfi
     t0 = time.perf_counter()
     for it in range(max_iters):
         trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed_arrays, eps,
-                                       jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels, groups)
+                                       jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels, groups,
+                                       lm.hessian_stride)
         new, new_off, new_fv, new_kept, new_terms = evaluate(trial, gated)
         pred = float(pred)
         rho = (cur - new) / pred if pred > 0 else -1.0

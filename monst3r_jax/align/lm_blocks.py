@@ -300,14 +300,53 @@ def align_lin(n, ld, st: LinState, data: AlignData, tab: Tables, eps, rows=None)
     return AlignLin(*materialize((r, wgt, c * nr, a.T, dphi.T, b), jnp.asarray(n) >= 0))
 
 
+class FlowFactors(NamedTuple):
+    """Per-pixel factors of the 7 independent flow Jacobian rows [rn x g_c, disp g_c, dq_c/dphi] (c = x, y)."""
+
+    g: tuple  # 2 x 3 x (D, P): g_c = R_o dq_c/da, world frame
+    rn: tuple  # 3 x (1, P): R_n ray
+    disp: jnp.ndarray  # (P,) 1 / (depth + 1e-6)
+    sphi: tuple  # 2 x (D, P): dq_c/dphi
+
+
+def flow_rows(fac: FlowFactors, sub=None):
+    """(D, 7, 2P') Jacobian rows, pixels of flow x then of flow y, on the pixels ``sub`` selects (a function
+    of the last axis; default all). Unmasked: every consumer weighs them with the flow weights, which are 0
+    off the mask."""
+    sub = sub or (lambda x: x)
+    rn, disp = tuple(sub(x) for x in fac.rn), sub(fac.disp)
+    rows = []
+    for c in range(2):
+        g = tuple(sub(x) for x in fac.g[c])
+        rows.append(jnp.stack([jnp.broadcast_to(x, g[0].shape)
+                               for x in list(cross3(rn, g)) + [disp * gi for gi in g] + [sub(fac.sphi[c])]], 1))
+    return jnp.concatenate(rows, -1)
+
+
+def flow_grad7(fac: FlowFactors, wds):
+    """(D, 7, k) J7^T (w d) summed over the pixels, for k weighted residuals wds = k x 2 x (D, P) (components),
+    without forming the rows: with q = sum_c wd_c g_c the rows give [sum rn x q, sum disp q, sum_c sphi_c wd_c].
+    The pixel sums are contractions (XLA:CPU turns long plain reductions into slow reduce-window trees)."""
+    d_, p = fac.g[0][0].shape
+    dt = fac.disp.dtype
+    q = jnp.stack([jnp.stack([wd[0] * fac.g[0][i] + wd[1] * fac.g[1][i] for i in range(3)], 1)
+                   for wd in wds], 2).reshape(d_, -1, p)  # (D, 3 k, P)
+    lhs = jnp.concatenate([jnp.concatenate(fac.rn, 0), fac.disp[None]], 0)  # (4, P)
+    m = jnp.einsum("jp,dlp->djl", lhs, q).reshape(d_, 4, 3, -1)  # (D, 4, 3, k): sum rn_j q_l, sum disp q_l
+    rq = jnp.stack([m[:, 1, 2] - m[:, 2, 1], m[:, 2, 0] - m[:, 0, 2], m[:, 0, 1] - m[:, 1, 0]], 1)  # sum rn x q
+    s = jnp.stack([jnp.stack([fac.sphi[0] * wd[0] + fac.sphi[1] * wd[1] for wd in wds], 1)], 1)  # (D, 1, k, P)
+    sp = jnp.einsum("dikp,p->dik", s, jnp.ones((p,), dt))
+    return jnp.concatenate([rq, m[:, 3], sp], 1)
+
+
 class FlowTerms(NamedTuple):
-    """Ego-flow residuals with source frame n and their Jacobian rows (masked)."""
+    """Ego-flow residuals with source frame n and their Jacobian (masked)."""
 
     d: jnp.ndarray  # (D, 2, P) residual
     w: jnp.ndarray  # (D, 2, P) IRLS weight
     loss: jnp.ndarray  # (D, 2, P) kept smooth-L1 loss
     Jd: jnp.ndarray  # (D, 2, P) d/d log-depth
-    J7: jnp.ndarray  # (D, 7, 2P) rows [rn x g, disp g, dq/dphi], pixels of flow x then of flow y
+    J7: FlowFactors | jnp.ndarray  # the factors of the rows (`flow_rows`), or with v7 the product (D, 2, P)
     E: jnp.ndarray  # (D, 13, 7) Jacobian over [dtheta_n, dt_n, dtheta_o, dt_o, dphi] = E J7
 
 
@@ -331,8 +370,8 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     a = R_o^T (R_n ray + (t_n - t_o) disp), disp = 1/(D + 1e-6); flow = (f a_xy + c a_z)/(a_z + 1e-6) - p.
     With g_c = R_o (dq_c/da) (the gradient of flow component c w.r.t. the world vector) the Jacobian row is
     [rn x g, disp g, g x wv, -disp g, g.d(rn)/dphi + explicit focal term]; only 7 rows are independent
-    (returned as J7 with the per-occurrence constant expansion E). With ``v7`` (D, 7) given, the J7 field
-    instead holds the product J7 v7 (D, 2, P) (back-substitution: the rows are never formed).
+    (their factors are returned as J7, see `flow_rows`, with the per-occurrence constant expansion E). With
+    ``v7`` (D, 7) given, the J7 field instead holds the product J7 v7 (D, 2, P) (back-substitution).
     """
     h, w = data.pred_i.shape[1:3]
     rows = (0, h) if rows is None else rows
@@ -373,10 +412,8 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     rnt, drt = tuple(rn[i][None] for i in range(3)), tuple(dray[i][None] for i in range(3))
     sphi = [dot3(g[c], drt) + foc[c] for c in range(2)]  # dq_c/dphi
     jd = [dot3(g[c], ddep) for c in range(2)]
-    if v7 is None:
-        rows = [jnp.stack([jnp.broadcast_to(x, zt.shape) for x in
-                           list(cross3(rnt, g[c])) + [disp * gi for gi in g[c]] + [sphi[c]]], 1) for c in range(2)]
-        J7 = jnp.concatenate(rows, -1) * jnp.tile(mf, (1, 1, 2))  # (D, 7, 2P), component-major
+    if v7 is None:  # the caller forms the rows on the pixels it needs
+        J7 = FlowFactors(g=g, rn=rnt, disp=disp, sphi=tuple(sphi))
     else:  # J7 v7 = g.(v_theta x rn + disp v_t) + dq/dphi v_phi, without forming the rows
         th = tuple(v7[:, i, None] for i in range(3))
         q = cross3(th, rnt)
@@ -392,7 +429,11 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     wgt = hub * kept * fl.scale[v][:, None, None]
     # materialise once: otherwise XLA fuses the weight chain above into every consumer (the 7-row broadcasts
     # of the Jacobian products, the reductions), recomputing it per output element (jit.materialize)
-    return FlowTerms(*materialize((d, wgt, loss * kept, Jd, J7), n >= 0), E=E)
+    if v7 is None:
+        d, wgt, loss, Jd = materialize((d, wgt, loss * kept, Jd), n >= 0)
+    else:
+        d, wgt, loss, Jd, J7 = materialize((d, wgt, loss * kept, Jd, J7), n >= 0)
+    return FlowTerms(d, wgt, loss, Jd, J7, E)
 
 
 def temporal_blocks(st: LinState, w_t: float, tw: float, eps):

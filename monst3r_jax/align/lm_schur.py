@@ -38,16 +38,35 @@ from monst3r_jax.align.lm_blocks import (
     dot3,
     flow_blocks,
     flow_expansion,
+    flow_grad7,
+    flow_rows,
     n_cams,
     row_tile,
     temporal_blocks,
 )
 from monst3r_jax.align.objective import AlignData
+from monst3r_jax.jit import materialize
 
 
-def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, rows=None):
-    """Per-frame blocks: Hdd (P,), gd (P,), B^T (Kn, P), idxB (Kn,), camera blocks [(blocks, grads, idx)],
-    model value (IRLS objective x A at the current iterate).
+def subsample(x, w: int, s: int):
+    """(..., P) -> (..., P_s): the pixels of every s-th row and column of a row band of width w (P = rows w)."""
+    if s == 1:
+        return x
+    lead, p = x.shape[:-1], x.shape[-1]
+    return x.reshape(lead + (p // w, w))[..., ::s, ::s].reshape(lead + (-1,))
+
+
+def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, inv_hdd, rows=None,
+                  stride: int = 1):
+    """Per-frame pieces of the reduced camera system: camera blocks [(H blocks, gradient, reduced gradient,
+    idx)], B^T (Kn, P_s) and its per-pixel weights (P_s,) for the Schur product, idxB (Kn,), model value
+    (IRLS objective x A at the current iterate).
+
+    The reduced gradient g_c - Hcd Hdd^-1 g_d equals J_c^T W (r - J_d x) with x = Hdd^-1 g_d per pixel: the
+    camera gradient of the residuals after the depth-only step, from the same moments as the gradient (no
+    cross block needed). The camera Hessian (camera blocks and the Schur product) is taken over the pixels of
+    every ``stride``-th row and column (P_s = P / stride^2, scaled by P / P_s): an inexact-Newton step whose
+    gradient stays exact, so the LM fixed point is unchanged (see `lm_direction`).
 
     Alignment camera blocks from the (D, 10, 10) weighted moments of the features f = (a, dphi, b, 1)
     (the Jacobian is linear in f, ``ALIGN_C``); depth-camera cross terms in closed form; flow blocks as
@@ -56,6 +75,11 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     e, o = tab.e[n], tab.o[n]
     fi = 6 * N
     dt = ld.dtype
+    wimg = data.pred_i.shape[2]
+
+    def sub(x):
+        return subsample(x, wimg, stride)
+
     pose_n = 6 * n + jnp.arange(6)
     pair_idx = 6 * N + 1 + 7 * e[:, None] + jnp.arange(7)  # (D, 7)
     al = align_lin(n, ld, st, data, tab, eps, rows)
@@ -63,53 +87,79 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     wsum = jnp.sum(al.w, 0)  # (P,)
     Hdd = wsum * jnp.sum(al.a * al.a, 0)
     gd = jnp.sum(al.w * jnp.sum(al.r * al.a[None], 1), 0)
-    F = jnp.concatenate([jnp.broadcast_to(al.a[None], (d_, 3, p_)), jnp.broadcast_to(al.phi[None], (d_, 3, p_)),
-                         al.b, jnp.ones((d_, 1, p_), dt)], 1)  # (D, 10, P)
-    Fw = F * al.w[:, None]
-    # one batched dot for the moments and the gradient moments (two cost 1.4x as much on XLA:CPU)
-    MG = jnp.einsum("dkp,dlp->dkl", Fw, jnp.concatenate([F, al.r], 1))  # (D, 10, 13)
-    M, G = MG[..., :10], MG[..., 10:]  # (D, 10, 10), (D, 10, 3)
-    Hc = [(M.reshape(d_, 100) @ jnp.asarray(ALIGN_CC, dt)).reshape(d_, 14, 14)]
-    gc = [G.reshape(d_, 30) @ jnp.asarray(ALIGN_C.reshape(30, 14), dt)]
-    own_idx = jnp.concatenate([pose_n, jnp.array([fi])])
-    idx = [jnp.concatenate([jnp.broadcast_to(own_idx, (d_, 7)), pair_idx], -1)]
-    A = tuple(al.a[i][None] for i in range(3))
-    B3 = tuple(al.b[:, i] for i in range(3))
-    # a^T J: zero on dtheta_n ([a]x a = 0), a on dt_n, a.dphi on dphi; a x b, -a, -a.b on the pair
-    own = wsum * jnp.concatenate([jnp.zeros((3, p_), dt), al.a, jnp.sum(al.a * al.phi, 0, keepdims=True)], 0)
-    ab = cross3(A, B3)
-    cols = [(al.w[:, None] * jnp.stack([ab[0], ab[1], ab[2], -jnp.broadcast_to(A[0], ab[0].shape),
-                                         -jnp.broadcast_to(A[1], ab[0].shape), -jnp.broadcast_to(A[2], ab[0].shape),
-                                         -dot3(A, B3)], 1)).reshape(-1, p_)]
-    idxB = [own_idx, pair_idx.reshape(-1)]
-    value = jnp.sum(al.val)
+    ft = None
     if fl is not None:
         ft = flow_blocks(n, ld, st, data, tab, fl, rows=rows)
         Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
         gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
-        Jw = ft.J7 * ft.w.reshape(d_, 1, -1)  # (D, 7, 2P)
-        H7 = jnp.einsum("dip,djp->dij", Jw, ft.J7)
+    inv = inv_hdd(Hdd)  # (P,) damped; 0 where a depth is not eliminated
+    x = inv * gd  # minus the depth-only step
+    rr = jnp.concatenate([al.r, al.r - al.a[None] * x], 1)  # (D, 6, P) residuals before / after the depth step
+    a_s, phi_s, b_s, w_s = sub(al.a), sub(al.phi), sub(al.b), sub(al.w)
+    ps = w_s.shape[-1]
+    ratio = p_ / ps
+
+    def features(a, phi, b):  # (D, 10, P') f = (a, dphi, b, 1)
+        return jnp.concatenate([jnp.broadcast_to(a[None], (d_, 3) + a.shape[1:]),
+                                jnp.broadcast_to(phi[None], (d_, 3) + a.shape[1:]), b,
+                                jnp.ones((d_, 1) + a.shape[1:], dt)], 1)
+
+    if stride == 1:  # one batched dot for the moments and the gradient moments (two cost 1.4x as much)
+        F = features(al.a, al.phi, al.b)
+        MG = jnp.einsum("dkp,dlp->dkl", F * al.w[:, None], jnp.concatenate([F, rr], 1))  # (D, 10, 16)
+        M, G = MG[..., :10], MG[..., 10:]
+    else:  # gradient moments over every pixel without the D-fold broadcasts of a and dphi
+        U = al.w[:, None] * rr
+        shared = jnp.concatenate([al.a, al.phi, jnp.ones((1, p_), dt)], 0)  # (7, P)
+        G7 = jnp.einsum("kp,dlp->dkl", shared, U)  # (D, 7, 6)
+        G = jnp.concatenate([G7[:, :6], jnp.einsum("dkp,dlp->dkl", al.b, U), G7[:, 6:]], 1)  # (D, 10, 6)
+        Fs = features(a_s, phi_s, b_s)
+        M = jnp.einsum("dkp,dlp->dkl", Fs * w_s[:, None], Fs)  # (D, 10, 10)
+    C = jnp.asarray(ALIGN_C.reshape(30, 14), dt)
+    Hc = [(M.reshape(d_, 100) @ jnp.asarray(ALIGN_CC, dt)).reshape(d_, 14, 14) * ratio]
+    gc = [G[..., :3].reshape(d_, 30) @ C]
+    gr = [G[..., 3:].reshape(d_, 30) @ C]
+    own_idx = jnp.concatenate([pose_n, jnp.array([fi])])
+    idx = [jnp.concatenate([jnp.broadcast_to(own_idx, (d_, 7)), pair_idx], -1)]
+    # the cross block, on the Hessian pixels
+    A = tuple(a_s[i][None] for i in range(3))
+    B3 = tuple(b_s[:, i] for i in range(3))
+    # a^T J: zero on dtheta_n ([a]x a = 0), a on dt_n, a.dphi on dphi; a x b, -a, -a.b on the pair
+    own = sub(wsum) * jnp.concatenate([jnp.zeros((3, ps), dt), a_s, jnp.sum(a_s * phi_s, 0, keepdims=True)], 0)
+    ab = cross3(A, B3)
+    cols = [(w_s[:, None] * jnp.stack([ab[0], ab[1], ab[2], -jnp.broadcast_to(A[0], ab[0].shape),
+                                       -jnp.broadcast_to(A[1], ab[0].shape), -jnp.broadcast_to(A[2], ab[0].shape),
+                                       -dot3(A, B3)], 1)).reshape(-1, ps)]
+    idxB = [own_idx, pair_idx.reshape(-1)]
+    value = jnp.sum(al.val)
+    if ft is not None:
+        wd = ft.w * ft.d
+        wdr = ft.w * (ft.d - ft.Jd * x)
+        g7 = jnp.einsum("dai,dik->dka", ft.E, flow_grad7(ft.J7, ((wd[:, 0], wd[:, 1]), (wdr[:, 0], wdr[:, 1]))))
+        gc.append(g7[:, 0])
+        gr.append(g7[:, 1])
+        J7 = materialize(flow_rows(ft.J7, sub), jnp.asarray(n) >= 0)  # (D, 7, 2 P_s): one buffer, 3 consumers
+        H7 = jnp.einsum("dip,djp->dij", J7 * sub(ft.w).reshape(d_, 1, -1), J7) * ratio
         Hc.append(jnp.einsum("dai,dij,dbj->dab", ft.E, H7, ft.E))
-        gc.append(jnp.einsum("dai,di->da", ft.E, jnp.einsum("dip,dp->di", Jw, ft.d.reshape(d_, -1))))
         # sum over the two flow components as two lane slices (a size-2 middle-axis reduction is slow)
-        wjd = ft.w * ft.Jd
-        h7 = ft.J7[..., :p_] * wjd[:, None, 0] + ft.J7[..., p_:] * wjd[:, None, 1]  # (D, 7, P)
-        hf = jnp.concatenate([h7[:, :6], jnp.einsum("dai,dip->dap", ft.E[:, 6:], h7)], 1)  # (D, 13, P)
+        wjd = sub(ft.w * ft.Jd)
+        h7 = J7[..., :ps] * wjd[:, None, 0] + J7[..., ps:] * wjd[:, None, 1]  # (D, 7, P_s)
+        hf = jnp.concatenate([h7[:, :6], jnp.einsum("dai,dip->dap", ft.E[:, 6:], h7)], 1)  # (D, 13, P_s)
         oth = 6 * o[:, None] + jnp.arange(6)  # (D, 6)
         idx.append(jnp.concatenate([jnp.broadcast_to(pose_n, (d_, 6)), oth, jnp.full((d_, 1), fi)], -1))
         own = own + jnp.concatenate([jnp.sum(hf[:, :6], 0), jnp.sum(hf[:, 12:], 0)], 0)
         u_ = tab.uo.shape[1]
         onehot = (tab.slot[n][None, :] == jnp.arange(u_)[:, None]).astype(dt)  # (U, D)
-        cols.append(jnp.einsum("ud,dkp->ukp", onehot, hf[:, 6:12]).reshape(-1, p_))
+        cols.append(jnp.einsum("ud,dkp->ukp", onehot, hf[:, 6:12]).reshape(-1, ps))
         idxB.append((6 * tab.uo[n][:, None] + jnp.arange(6)).reshape(-1))
         value = value + jnp.sum(ft.loss * fl.scale[tab.v[n]][:, None, None])
     Bt = jnp.concatenate([own] + cols, 0)
-    return Hdd, gd, Bt, jnp.concatenate(idxB), list(zip(Hc, gc, idx)), value
+    return list(zip(Hc, gc, gr, idx)), Bt, sub(inv) * ratio, jnp.concatenate(idxB), value
 
 
 def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, dc_eff, rows=None):
-    """Hdd (P,), gd (P,) and B_n dc (P,) computed matrix-free (J v in closed form), for the depth
-    back-substitution."""
+    """Hdd (P,), gd (P,), B_n dc (P,) and sum_k w_k (J_c,k dc)^2 (P,) over the frame's residuals k, computed
+    matrix-free (J v in closed form): the depth back-substitution and the exact model decrease of the step."""
     N = st.R.shape[0]
     e, o = tab.e[n], tab.o[n]
     fi = 6 * N
@@ -129,6 +179,7 @@ def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLi
     Jv = [txo[i] + v[:, 3 + i, None] + al.phi[i][None] * v[:, 6, None] + bxo[i] - v[:, 10 + i, None]
           - B3[i] * v[:, 13, None] for i in range(3)]
     bdc = jnp.sum(al.w * dot3(A, Jv), 0)
+    jj = jnp.sum(al.w * dot3(Jv, Jv), 0)
     if fl is not None:
         i_f = jnp.concatenate([jnp.broadcast_to(pose_n, (d_, 6)), 6 * o[:, None] + jnp.arange(6),
                                jnp.full((d_, 1), fi)], -1)
@@ -138,17 +189,16 @@ def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLi
         gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
         Jcv = ft.J7  # (D, 2, P) = J7 v7
         bdc = bdc + jnp.sum(ft.w * ft.Jd * Jcv, (0, 1))
-    return Hdd, gd, bdc
+        jj = jj + jnp.sum(ft.w * Jcv * Jcv, (0, 1))
+    return Hdd, gd, bdc, jj
 
 
-_BACKSUB_MATRIX_FREE = True  # False: B_n @ dc via the full per-frame system (reference)
-
-
-def _scatter(M, g, blocks):
-    for Hb, gb, ib in blocks:
+def _scatter(M, gs, blocks):
+    """Adds the blocks (H, g_1 .. g_k, idx) into M (K, K) and the k vectors gs."""
+    for Hb, *gb, ib in blocks:
         M = M.at[ib[..., :, None], ib[..., None, :]].add(Hb)
-        g = g.at[ib].add(gb)
-    return M, g
+        gs = tuple(g.at[ib].add(b) for g, b in zip(gs, gb, strict=True))
+    return M, gs
 
 
 def _inv_damped(Hdd, lam):
@@ -159,7 +209,7 @@ def _inv_damped(Hdd, lam):
 def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, lam,
                  w_t: float, tw: float, eps, pose_fixed, max_dl: float | None = None,
                  tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None, norm_pw_scale: bool = True,
-                 groups: tuple | None = None):
+                 groups: tuple | None = None, stride: int = 1):
     """Solve the damped IRLS-GN system. Returns (dc_raw (K,), dl (N,H,W), pred (model decrease x A),
     value (IRLS model value x A at the current iterate)).
 
@@ -182,7 +232,17 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
 
     ``groups`` (`occurrence_groups`, static): frames scanned together with only as many occurrence slots as
     the group needs (frames at the ends of a sliding-window graph have far fewer pairs than D); the step is
-    the same up to float summation order. None = one scan over every frame with D slots."""
+    the same up to float summation order. None = one scan over every frame with D slots.
+
+    ``stride`` (static): the camera Hessian (the camera blocks and the Schur product over the eliminated
+    depths) from the pixels of every stride-th row and column only, scaled by the pixel ratio; the gradient,
+    the reduced gradient and the depth back-substitution stay exact. This is an inexact-Newton (subsampled
+    Hessian) step: the camera system is the exact Schur complement of a subsampled problem (positive
+    semi-definite by construction), the LM fixed point (zero gradient) is the one of the full problem, and
+    ``pred`` is the exact model decrease of the step taken (computed matrix-free in the back-substitution),
+    so the accept / damping logic sees the true model. The Hessian is a smooth sum over ~37 k pixels per
+    frame, so a regular sub-grid estimates it closely while its cost (the cross block and its Gram product,
+    most of the step) falls by stride^2."""
     N, h, w = params.log_depth.shape
     E = params.pw_poses.shape[0]
     K = n_cams(N, E)
@@ -206,25 +266,24 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
         return jnp.where(dfix[n], 0.0, _inv_damped(Hdd, lam))
 
     def body(tg, carry, x):
-        Hcc, gc, Ss, rs, val = carry
+        Hcc, gc, gr, Ss, val = carry
         n, r, k = x
-        Hdd, gd, Bt, idxB, blocks, v = _frame_system(n, ld[k], st, data, tg, fl, eps, (r, hr))
-        Hcc, gc = _scatter(Hcc, gc, blocks)
-        Bi = Bt * inv_hdd(Hdd, n)[None]
-        Ss = Ss.at[idxB[:, None], idxB[None, :]].add(Bi @ Bt.T)
-        rs = rs.at[idxB].add(Bi @ gd)
-        return (Hcc, gc, Ss, rs, val + v), None
+        blocks, Bt, wB, idxB, v = _frame_system(n, ld[k], st, data, tg, fl, eps,
+                                                functools.partial(inv_hdd, n=n), (r, hr), stride)
+        Hcc, (gc, gr) = _scatter(Hcc, (gc, gr), blocks)
+        Ss = Ss.at[idxB[:, None], idxB[None, :]].add((Bt * wB[None]) @ Bt.T)
+        return (Hcc, gc, gr, Ss, val + v), None
 
     z = jnp.zeros((K, K), dt)
     zk = jnp.zeros((K,), dt)
-    carry = (z, zk, z, zk, jnp.zeros((), dt))
+    carry = (z, zk, zk, z, jnp.zeros((), dt))
     for tg, xs in scans:
         carry, _ = jax.lax.scan(functools.partial(body, tg), carry, xs)
-    Hcc, gc, Ss, rs, value = carry
+    Hcc, gc, gr, Ss, value = carry
     Ht, gt, vt = temporal_blocks(st, A * w_t, tw, eps)
     tidx = jnp.concatenate([6 * jnp.arange(N - 1)[:, None] + jnp.arange(6),
                             6 * jnp.arange(1, N)[:, None] + jnp.arange(6)], -1)
-    Hcc, gc = _scatter(Hcc, gc, [(Ht, gt, tidx)])
+    Hcc, (gc, gr) = _scatter(Hcc, (gc, gr), [(Ht, gt, gt, tidx)])
     value = value + jnp.sum(vt)
 
     sidx = 6 * N + 1 + 7 * jnp.arange(E) + 6
@@ -245,7 +304,7 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     Dc = Dc + 1e-6 * jnp.mean(jnp.abs(Dc))
     S = proj_mat(Hcc - Ss) + jnp.diag(lam * Dc)
     g_raw = proj_vec(gc)
-    rhs = proj_vec(gc - rs)
+    rhs = proj_vec(gr)
     fixed = jnp.concatenate([jnp.repeat(jnp.asarray(pose_fixed, bool), 6),
                              jnp.asarray(False if focal_fixed is None else focal_fixed, bool)[None],
                              jnp.zeros(7 * E, bool)])
@@ -258,27 +317,27 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     dc_eff = proj_vec(dc)
 
     def back(tg, carry, x):
-        gdl, ddl = carry
+        gdl, qdl = carry
         n, r, k = x
-        if _BACKSUB_MATRIX_FREE:
-            Hdd, gd, bdc = _frame_backsub(n, ld[k], st, data, tg, fl, eps, dc_eff, (r, hr))
-        else:
-            Hdd, gd, Bt, idxB, _, _ = _frame_system(n, ld[k], st, data, tg, fl, eps, (r, hr))
-            bdc = dc_eff[idxB] @ Bt
+        Hdd, gd, bdc, jj = _frame_backsub(n, ld[k], st, data, tg, fl, eps, dc_eff, (r, hr))
         dl = -inv_hdd(Hdd, n) * (gd + bdc)
         if max_dl is not None:
             dl = jnp.clip(dl, -max_dl, max_dl)
-        return (gdl + jnp.sum(gd * dl), ddl + jnp.sum(Hdd * dl * dl)), dl
+        # sum_k w_k (J_k dz)^2 over the band's residuals, dz = (dl, dc): (J_c dc)^2 + 2 dl Hdc dc + dl^2 Hdd
+        return (gdl + jnp.sum(gd * dl), qdl + jnp.sum(jj + dl * (2.0 * bdc + Hdd * dl))), dl
 
     carry, dls = (jnp.zeros((), dt), jnp.zeros((), dt)), []
     for tg, xs in scans:
         carry, dl_g = jax.lax.scan(functools.partial(back, tg), carry, xs)
         dls.append(dl_g)
-    gdl, ddl = carry
+    gdl, qdl = carry
     dl = dls[0]
     if len(dls) > 1:  # the groups' bands back in frame-major order (a static permutation)
         order = np.argsort([f * nt + b for _, _, frames in groups for f in frames for b in range(nt)])
         dl = jnp.concatenate(dls)[order]
-    gdelta = jnp.dot(g_raw, dc) + gdl
-    pred = -0.5 * gdelta + 0.5 * lam * (jnp.sum(Dc * dc * dc) + ddl)
+    # the model decrease -(g.dz + dz.H.dz / 2) of the step taken (exact also for an inexact camera solve or
+    # clipped depth steps); the temporal term is the only camera-only residual
+    vt_ = dc_eff[tidx]  # (N - 1, 12)
+    qt = jnp.sum(jnp.einsum("ti,tij,tj->t", vt_, Ht, vt_))
+    pred = -(jnp.dot(g_raw, dc) + gdl + 0.5 * (qdl + qt))
     return dc, dl.reshape(N, h, w), pred, value

@@ -170,13 +170,17 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
 
 # persist: a new process loads its executable instead of tracing and lowering it again (monst3r_jax.aot)
 @functools.partial(tuned_jit, static_argnames=("cfg", "n_frames"), tuned=False, persist=True)
-def _chunk_votes(acc, geo, ei, ej, use_i, use_j, fij, fji, cfg, n_frames):
+def _chunk_votes(acc, geo, fij, fji, ids, w, cfg, n_frames):
     """Accumulate one chunk of B edges into acc = 4 x (N, H, W): votes / valid maps, with and without FB check.
 
-    geo = (D_i, D_j (B, H, W), K_i, K_j (B, 3, 3), T_i, T_j (B, 4, 4)): the geometry the ego flow is built from
-    (global solution, or each pair's own PairViewer estimate); ei, ej (B,) source frames; use_* (B,) float weights.
+    geo: `_vote_masks`' geometry arrays (global solution, or each pair's own PairViewer estimate); fij, fji
+    (E', 2, H, W) all flows; ids (5, B) int32: the chunk's rows of the flows, of the ``_a`` and the ``_b``
+    geometry, and its source frames i and j; w (2, B): the weights of the two directions.
     """
-    Di, Dj, Ki, Kj, Ti, Tj = geo
+    e, ra, rb, ei, ej = ids
+    Di, Dj, Ki, Kj, Ti, Tj = (a[r] for a, r in zip(geo, (ra, rb) * 3))
+    fij, fji = fij[e].astype(jnp.float32), fji[e].astype(jnp.float32)
+    use_i, use_j = w
     one = jax.vmap(lambda a, b, c, d, e, f, g, h: _one_direction(a, b, c, d, e, f, g, h, cfg))
     out_i = one(Di, Dj, Ki, Kj, Ti, Tj, fij, fji)
     out_j = one(Dj, Di, Kj, Ki, Tj, Ti, fji, fij)
@@ -238,27 +242,30 @@ def update_masks_global(c2w, K, depths, flow_ij, flow_ji, edges, init_masks=None
         if init_masks.shape != (N, H, W):
             raise ValueError(f"update_masks_global: init_masks must be ({N}, {H}, {W}), got {init_masks.shape}")
     idx, use_i, use_j = directed_maps(edges, N, cfg.max_offset)
-
-    def geometry(e):
-        i, j = jnp.asarray(edges[e, 0]), jnp.asarray(edges[e, 1])
-        return D[i], D[j], Km[i], Km[j], T[i], T[j]
-
-    return _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, (N, H, W), init_masks, cfg)
+    # the geometry of edge e is frame i_e's and frame j_e's
+    return _vote_masks(idx, use_i, use_j, edges, fij, fji, (D, D, Km, Km, T, T), edges, (N, H, W), init_masks, cfg)
 
 
-def _vote_masks(idx, use_i, use_j, edges, fij, fji, geometry, shape, init_masks, cfg) -> GlobalMasks:
-    """Chunked accumulation over the edges idx; geometry(e (B,) edge indices) -> the ``geo`` tuple of _chunk_votes."""
+def _vote_masks(idx, use_i, use_j, edges, fij, fji, geo, geo_rows, shape, init_masks, cfg) -> GlobalMasks:
+    """Chunked accumulation over the edges idx. ``geo`` = (D_a, D_b (M, H, W), K_a, K_b (M, 3, 3), T_a, T_b
+    (M, 4, 4)): the geometry the ego flows are built from; edge e's source-i side is row geo_rows[e, 0] of the
+    ``_a`` arrays, its source-j side row geo_rows[e, 1] of the ``_b`` arrays. Every array goes to the device
+    once; the chunks gather their rows inside the jitted program."""
     N = shape[0]
     acc = tuple(jnp.zeros(shape, jnp.float32) for _ in range(4))
+    geo = tuple(jnp.asarray(a, jnp.float32) for a in geo)
+    m = int(np.max(idx)) + 1  # the flows the maps use, in their stored dtype (float16 DIS flows stay half size)
+    fij, fji = jnp.asarray(fij[:m]), jnp.asarray(fji[:m])
+    rows = np.asarray(geo_rows, np.int32)
     B = cfg.chunk
     for s in range(0, len(idx), B):
         sl = np.arange(s, s + B)
         real = sl < len(idx)
         sl = np.minimum(sl, len(idx) - 1)  # pad the last chunk (weight 0) so every chunk compiles once
         e = idx[sl]
-        acc = _chunk_votes(acc, geometry(e), jnp.asarray(edges[e, 0]), jnp.asarray(edges[e, 1]),
-                                jnp.asarray(use_i[sl] & real, jnp.float32), jnp.asarray(use_j[sl] & real, jnp.float32),
-                                jnp.asarray(fij[e], jnp.float32), jnp.asarray(fji[e], jnp.float32), cfg, N)
+        ids = np.stack([e, rows[e, 0], rows[e, 1], edges[e, 0], edges[e, 1]]).astype(np.int32)  # (5, B)
+        w = np.stack([use_i[sl] & real, use_j[sl] & real]).astype(np.float32)  # (2, B)
+        acc = _chunk_votes(acc, geo, fij, fji, ids, w, cfg, N)
     H, W = shape[1:]
     counts = np.outer(_window_counts(H, cfg.smooth), _window_counts(W, cfg.smooth)) if cfg.smooth > 1 else None
     glob, score, den = (np.asarray(a) for a in _finish_votes(acc, counts, cfg))
@@ -344,7 +351,6 @@ def robust_self_masks(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, flow_
         raise ValueError(f"robust_self_masks: geometry depths {geometry.depth_i.shape}, need ({half}, {H}, {W})")
     idx, use_i, use_j = directed_maps(fwd, n_frames, cfg.max_offset)
 
-    def geo(e):  # e indexes the forward edges (idx = arange(half) for this layout)
-        return tuple(jnp.asarray(a[e]) for a in geometry)
-
-    return _vote_masks(idx, use_i, use_j, fwd, fij[:half], fji[:half], geo, (n_frames, H, W), None, cfg).masks
+    rows = np.repeat(np.arange(half)[:, None], 2, 1)  # forward edge e's geometry is row e (idx = arange(half))
+    return _vote_masks(idx, use_i, use_j, fwd, fij[:half], fji[:half], tuple(geometry), rows, (n_frames, H, W), None,
+                       cfg).masks

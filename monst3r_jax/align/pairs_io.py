@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import struct
 import zipfile
 import zlib
 
@@ -125,26 +126,40 @@ class PairsData:
         return self
 
 
-def _read_aligned(z, key: str) -> np.ndarray:
+def _read_aligned(z, key: str, raw) -> np.ndarray:
     """One npz member read straight into a 64-byte aligned buffer (see utils.aligned_empty: the alignment
-    then shares it with XLA:CPU instead of copying); falls back to numpy's reader for unusual members."""
+    then shares it with XLA:CPU instead of copying). A stored (uncompressed) member is read from its offset
+    in the file ``raw`` (unbuffered): zipfile's reader would copy it through its buffers and CRC it, 0.5-0.9 s
+    for room_orbit's 227 MB (the npy header's shape and dtype still bound what is read). Anything else
+    (compressed, Fortran order, objects) goes through numpy's reader."""
     try:
-        with z.zip.open(key + ".npy") as f:
-            version = np.lib.format.read_magic(f)
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, fortran, dtype = read(f)
-            if fortran or dtype.hasobject:
-                return z[key]
-            out = aligned_empty(shape, dtype)
-            view, got = memoryview(out.reshape(-1).view(np.uint8)), 0
-            while got < view.nbytes:
-                k = f.readinto(view[got:])
-                if not k:
-                    raise ValueError(f"member {key!r} is truncated ({got} of {view.nbytes} bytes)")
-                got += k
-            return out
+        info = z.zip.getinfo(key + ".npy")
     except (KeyError, AttributeError):
         return z[key]
+    if info.compress_type != zipfile.ZIP_STORED:
+        return z[key]
+    raw.seek(info.header_offset)
+    head = raw.read(30)
+    if len(head) != 30 or head[:4] != b"PK\x03\x04":
+        raise ValueError(f"member {key!r}: bad local header")
+    name_len, extra_len = struct.unpack("<HH", head[26:30])
+    start = info.header_offset + 30 + name_len + extra_len
+    raw.seek(start)
+    version = np.lib.format.read_magic(raw)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read(raw)
+    if fortran or dtype.hasobject:
+        return z[key]
+    out = aligned_empty(shape, dtype)
+    view, got = memoryview(out.reshape(-1).view(np.uint8)), 0
+    if raw.tell() + view.nbytes > start + info.file_size:
+        raise ValueError(f"member {key!r} holds {info.file_size} bytes, its header says {shape} {dtype}")
+    while got < view.nbytes:
+        k = raw.readinto(view[got:])
+        if not k:
+            raise ValueError(f"member {key!r} is truncated ({got} of {view.nbytes} bytes)")
+        got += k
+    return out
 
 
 def load_pairs(path) -> PairsData:
@@ -156,7 +171,7 @@ def load_pairs(path) -> PairsData:
         raise FileNotFoundError(f"saved-pairs file not found: {path}") from None
     except (OSError, ValueError, zipfile.BadZipFile) as ex:
         raise ValueError(f"{path}: not a readable .npz saved-pairs file ({ex})") from None
-    with z:
+    with z, open(path, "rb", buffering=0) as raw:
         if not isinstance(z, np.lib.npyio.NpzFile):
             raise ValueError(f"{path}: expected an .npz archive, got a single array")
         keys = set(z.files)
@@ -164,10 +179,10 @@ def load_pairs(path) -> PairsData:
         if missing:
             raise ValueError(f"{path}: missing key(s) {missing} (has {sorted(keys)})")
         try:
-            kw = {k: _read_aligned(z, k) for k in _REQUIRED}
+            kw = {k: _read_aligned(z, k, raw) for k in _REQUIRED}
             for k in _OPTIONAL:
                 if k in keys:
-                    kw[k] = z[k].item() if k == "meta" else _read_aligned(z, k)
+                    kw[k] = z[k].item() if k == "meta" else _read_aligned(z, k, raw)
         except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as ex:
             raise ValueError(f"{path}: cannot read the saved pairs ({ex})") from None
     return PairsData(**kw).validate(where=path)

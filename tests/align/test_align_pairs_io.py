@@ -83,3 +83,31 @@ def test_not_an_npz(tmp_path):
         load_pairs(p)
     with pytest.raises(FileNotFoundError, match="not found"):
         load_pairs(tmp_path / "none.npz")
+
+
+def test_stored_members_read_aligned_compressed_through_numpy(tmp_path):
+    d = _small(np.random.default_rng(3))
+    arrays = {k: v for k, v in vars(d).items() if v is not None and k != "meta"}
+    for name, writer in (("stored.npz", np.savez), ("deflated.npz", np.savez_compressed)):
+        writer(tmp_path / name, **arrays)
+        r = load_pairs(tmp_path / name)
+        for k, v in arrays.items():
+            np.testing.assert_array_equal(getattr(r, k), v, err_msg=f"{name} {k}")
+    r = load_pairs(tmp_path / "stored.npz")
+    assert all(getattr(r, k).ctypes.data % 64 == 0 for k in ("pts1", "conf1", "pts2", "conf2", "flow_ij"))
+
+
+def test_member_shorter_than_its_header(tmp_path):
+    import io
+    import zipfile
+
+    d = _small(np.random.default_rng(4), flow=False)
+    p = tmp_path / "short.npz"
+    with zipfile.ZipFile(p, "w", zipfile.ZIP_STORED) as z:
+        for k in ("edges", "pts1", "conf1", "pts2", "conf2", "images"):
+            buf = io.BytesIO()
+            np.save(buf, getattr(d, k))
+            data = buf.getvalue()
+            z.writestr(f"{k}.npy", data[:-8] if k == "conf1" else data)  # conf1 loses its last 2 values
+    with pytest.raises(ValueError, match=r"short.npz: cannot read the saved pairs \(member 'conf1' holds \d+ bytes"):
+        load_pairs(p)

@@ -27,12 +27,15 @@ def _rel(c2w):
     return np.einsum("aij,bjk->abik", inv, c2w)  # (N, N, 4, 4) T_a^-1 T_b
 
 
-def test_lm_converges_to_exact_solution_monotonically():
+@pytest.mark.parametrize("stride", [1, 2])
+def test_lm_converges_to_exact_solution_monotonically(stride):
+    """The exact GN step (stride 1) and the default subsampled camera Hessian (stride 2: an inexact step with
+    the exact gradient) reach the same exact solution."""
     pairs, exact, gt = problem(frames=(0, 2, 4, 6), stride=12)
     data = make_align_data(pairs, CFG)
     p0 = perturb(exact, seed=1)
     start = float(objective(p0, data, CFG, epoch=CFG.flow_start_iter)[0])
-    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12, rtol=1e-9))
+    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12, rtol=1e-9, hessian_stride=stride))
     assert info["with_flow"]
     obj = np.concatenate([[info["init_objective"]], info["objective"]])
     assert np.all(np.diff(obj) <= 0.0), obj  # accepted steps only lower the objective

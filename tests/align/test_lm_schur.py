@@ -105,7 +105,7 @@ def test_schur_step_equals_dense_gauss_newton():
                                                     CFG, epoch=CFG.flow_start_iter)[0]))(z0)
         np.testing.assert_allclose(g, A * np.asarray(gobj), rtol=1e-7, atol=1e-9 * np.abs(g).max())
 
-        step = jax.jit(lm_direction, static_argnums=(6, 7, 10, 11))
+        step = jax.jit(lm_direction, static_argnums=(6, 7, 10, 11, 14, 15, 16))
         diag = np.diag(H).copy()
         diag[npix:] += 1e-6 * np.mean(np.abs(diag[npix:]))
         p_frame = npix // n
@@ -134,3 +134,43 @@ def test_schur_step_equals_dense_gauss_newton():
             np.testing.assert_allclose(np.asarray(dl).ravel(), dz[:npix], rtol=0, atol=1e-8 * scale)
             # model decrease -(g.dz + dz.H.dz/2)
             np.testing.assert_allclose(float(pred), -(g @ dz + 0.5 * dz @ H @ dz), rtol=1e-7)
+
+        # stride 2: the camera Hessian from the pixels of every 2nd row and column (x ratio), everything else
+        # exact. Reference: the Schur complement of the dense Hessian of those pixels' residuals (x ratio, the
+        # temporal rows as they are), the exact reduced gradient, the exact back-substitution and model decrease.
+        ys, xs = np.meshgrid(np.arange(h) % 2 == 0, np.arange(w) % 2 == 0, indexing="ij")
+        on = ys & xs
+        ratio = on.size / on.sum()
+        e_, t_ = params.pw_poses.shape[0], n - 1
+        pix = np.where(on, ratio, 0.0)
+        rw = np.concatenate([np.broadcast_to(pix[None, :, :, None], (e_, h, w, 3)).ravel()] * 2
+                            + [np.broadcast_to(pix[None, None], (e_, 2, h, w)).ravel()] * 2
+                            + [np.ones(t_ * 9), np.ones(t_ * 3)])
+        Hs = np.asarray(J.T @ (rw[:, None] * J))
+        lam = 1e-2
+        pose_fixed = np.arange(n) == fixed
+        free = np.ones(npix + K, bool)
+        free[npix + 6 * fixed: npix + 6 * fixed + 6] = False
+        free[npix + 6 * n + 1 + 6] = False
+        free[:npix] &= np.diag(H)[:npix] > 0
+        dc, dl, pred, _ = step(params, decode(params), data, tab, fl, lam, CFG.temporal_smoothing_weight,
+                               CFG.translation_weight, EPS, jnp.asarray(pose_fixed), None, None, None, None, True,
+                               None, 2)
+        d_idx = np.flatnonzero(free[:npix])
+        c_idx = npix + np.flatnonzero(free[npix:])
+        s_idx = d_idx[on.ravel()[d_idx % p_frame]]  # the Hessian pixels
+        hdd = np.diag(H)[d_idx] * (1 + lam)
+        g_red = g[c_idx] - H[np.ix_(c_idx, d_idx)] @ (g[d_idx] / hdd)
+        dcs = np.diag(Hs)[npix:].copy()
+        dcs += 1e-6 * np.mean(np.abs(dcs))
+        S = (Hs[np.ix_(c_idx, c_idx)] + lam * np.diag(dcs[c_idx - npix])
+             - Hs[np.ix_(c_idx, s_idx)] @ (Hs[np.ix_(s_idx, c_idx)] / (np.diag(Hs)[s_idx] * (1 + lam))[:, None]))
+        dz = np.zeros(npix + K)
+        dz[c_idx] = np.linalg.solve(S, -g_red)
+        dz[d_idx] = -(g[d_idx] + H[np.ix_(d_idx, c_idx)] @ dz[c_idx]) / hdd
+        scale = np.abs(dz).max()
+        np.testing.assert_allclose(np.asarray(dc), dz[npix:], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(np.asarray(dl).ravel(), dz[:npix], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(float(pred), -(g @ dz + 0.5 * dz @ H @ dz), rtol=1e-7)
+        # an inexact step, but a descent direction with a positive model decrease
+        assert g @ dz < 0 and float(pred) > 0
