@@ -84,7 +84,7 @@ class LMConfig:
     max_rejects: int = 5  # stop after this many consecutive rejected steps (round-off floor reached)
     # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries; the
     # step does not depend on it (up to float summation order). room_orbit (144 x 256, 20 slots), stride 2:
-    # 39 / 79 / 134 MB of step temporaries at 8192 / 18432 / 36864 (3 / 2 / 1 bands per frame), and the step
+    # 39 / 79 / 134 MB of step temporaries at 8192 / 18432 / 36864 (6 / 2 / 1 bands per frame), and the step
     # ~20 % faster at 18432 than at 8192 (fewer, larger kernels), no faster per whole frame
     tile_pixels: int | None = 18432
     # frames scanned in up to this many groups by occurrence count, each with only the slots it needs

@@ -12,6 +12,11 @@ applied (T = diag(I, P), P = I - 11^T/E on the sigma entries), the gauge (pose o
 sigma_0: the objective is invariant to a rigid world motion and to a common sigma shift) is removed, and
 the dense K x K system is solved by Cholesky. A second scan back-substitutes the depths.
 
+Default (``stride`` 2, `lm.LMConfig.hessian_stride`): S and the camera blocks come from every 2nd pixel row
+and column, the gradient, the reduced gradient (from depth-corrected residual moments) and the back-
+substitution from every pixel, and the model decrease of the step is computed exactly (matrix-free): a
+subsampled-Hessian inexact-Newton step with the full problem's fixed point.
+
 Cost (XLA:CPU is memory-bound here): no (D, P, 3, 14) Jacobian is ever formed. Alignment camera blocks come
 from (D, 10, 10) weighted feature moments (the Jacobian is linear in (a, dphi, b, 1), ``ALIGN_C``), the
 depth-camera cross terms in closed form; the flow Jacobian has only 7 independent rows per pixel
