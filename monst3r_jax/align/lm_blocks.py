@@ -150,7 +150,7 @@ def pixel_coords(w, dtype, rows):
     return (q % w).astype(dtype), (r0 + q // w).astype(dtype)
 
 
-def occurrence_groups(tab: Tables, max_groups: int = 2, min_gain: float = 0.05) -> tuple | None:
+def occurrence_groups(tab: Tables, max_groups: int = 3, min_gain: float = 0.05) -> tuple | None:
     """Frames grouped by their number of occurrences, for `lm_schur.lm_direction`'s ``groups``.
 
     Every frame is computed with D slots (the largest count; `Tables`), the padding slots masked. On a
@@ -334,8 +334,8 @@ def flow_grad7(fac: FlowFactors, wds):
     lhs = jnp.concatenate([jnp.concatenate(fac.rn, 0), fac.disp[None]], 0)  # (4, P)
     m = jnp.einsum("jp,dlp->djl", lhs, q).reshape(d_, 4, 3, -1)  # (D, 4, 3, k): sum rn_j q_l, sum disp q_l
     rq = jnp.stack([m[:, 1, 2] - m[:, 2, 1], m[:, 2, 0] - m[:, 0, 2], m[:, 0, 1] - m[:, 1, 0]], 1)  # sum rn x q
-    s = jnp.stack([jnp.stack([fac.sphi[0] * wd[0] + fac.sphi[1] * wd[1] for wd in wds], 1)], 1)  # (D, 1, k, P)
-    sp = jnp.einsum("dikp,p->dik", s, jnp.ones((p,), dt))
+    s = jnp.stack([fac.sphi[0] * wd[0] + fac.sphi[1] * wd[1] for wd in wds], 1)  # (D, k, P)
+    sp = jnp.einsum("dkp,p->dk", s, jnp.ones((p,), dt))[:, None]  # (D, 1, k)
     return jnp.concatenate([rq, m[:, 3], sp], 1)
 
 
@@ -346,8 +346,9 @@ class FlowTerms(NamedTuple):
     w: jnp.ndarray  # (D, 2, P) IRLS weight
     loss: jnp.ndarray  # (D, 2, P) kept smooth-L1 loss
     Jd: jnp.ndarray  # (D, 2, P) d/d log-depth
-    J7: FlowFactors | jnp.ndarray  # the factors of the rows (`flow_rows`), or with v7 the product (D, 2, P)
     E: jnp.ndarray  # (D, 13, 7) Jacobian over [dtheta_n, dt_n, dtheta_o, dt_o, dphi] = E J7
+    fac: FlowFactors | None  # the factors of the 7 rows J7 (`flow_rows`, `flow_grad7`); None with v7
+    Jv: jnp.ndarray | None  # (D, 2, P) the product J7 v7 when v7 is given, else None
 
 
 def flow_expansion(n, st: LinState, tab: Tables):
@@ -370,8 +371,8 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     a = R_o^T (R_n ray + (t_n - t_o) disp), disp = 1/(D + 1e-6); flow = (f a_xy + c a_z)/(a_z + 1e-6) - p.
     With g_c = R_o (dq_c/da) (the gradient of flow component c w.r.t. the world vector) the Jacobian row is
     [rn x g, disp g, g x wv, -disp g, g.d(rn)/dphi + explicit focal term]; only 7 rows are independent
-    (their factors are returned as J7, see `flow_rows`, with the per-occurrence constant expansion E). With
-    ``v7`` (D, 7) given, the J7 field instead holds the product J7 v7 (D, 2, P) (back-substitution).
+    (their factors are returned as ``fac``, see `flow_rows`, with the per-occurrence constant expansion E).
+    With ``v7`` (D, 7) given, ``Jv`` holds the product J7 v7 (D, 2, P) instead (back-substitution).
     """
     h, w = data.pred_i.shape[1:3]
     rows = (0, h) if rows is None else rows
@@ -412,13 +413,14 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     rnt, drt = tuple(rn[i][None] for i in range(3)), tuple(dray[i][None] for i in range(3))
     sphi = [dot3(g[c], drt) + foc[c] for c in range(2)]  # dq_c/dphi
     jd = [dot3(g[c], ddep) for c in range(2)]
+    fac = Jv = None
     if v7 is None:  # the caller forms the rows on the pixels it needs
-        J7 = FlowFactors(g=g, rn=rnt, disp=disp, sphi=tuple(sphi))
+        fac = FlowFactors(g=g, rn=rnt, disp=disp, sphi=tuple(sphi))
     else:  # J7 v7 = g.(v_theta x rn + disp v_t) + dq/dphi v_phi, without forming the rows
         th = tuple(v7[:, i, None] for i in range(3))
         q = cross3(th, rnt)
         q = tuple(q[i] + disp * v7[:, 3 + i, None] for i in range(3))
-        J7 = jnp.stack([dot3(g[c], q) + sphi[c] * v7[:, 6, None] for c in range(2)], 1) * mf  # (D, 2, P)
+        Jv = jnp.stack([dot3(g[c], q) + sphi[c] * v7[:, 6, None] for c in range(2)], 1) * mf  # (D, 2, P)
     Jd = jnp.stack(jd, 1) * mf  # (D, 2, P)
     E = flow_expansion(n, st, tab)
     d = ego * mf - F * mf
@@ -432,8 +434,8 @@ def flow_blocks(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin, 
     if v7 is None:
         d, wgt, loss, Jd = materialize((d, wgt, loss * kept, Jd), n >= 0)
     else:
-        d, wgt, loss, Jd, J7 = materialize((d, wgt, loss * kept, Jd, J7), n >= 0)
-    return FlowTerms(d, wgt, loss, Jd, J7, E)
+        d, wgt, loss, Jd, Jv = materialize((d, wgt, loss * kept, Jd, Jv), n >= 0)
+    return FlowTerms(d, wgt, loss, Jd, E, fac, Jv)
 
 
 def temporal_blocks(st: LinState, w_t: float, tw: float, eps):

@@ -61,6 +61,16 @@ def subsample(x, w: int, s: int):
     return x.reshape(lead + (p // w, w))[..., ::s, ::s].reshape(lead + (-1,))
 
 
+def _depth_terms(al, ft):
+    """(Hdd, gd) (P,) each: the per-pixel log-depth diagonal and gradient of the alignment and (ft) flow terms."""
+    Hdd = jnp.sum(al.w, 0) * jnp.sum(al.a * al.a, 0)
+    gd = jnp.sum(al.w * jnp.sum(al.r * al.a[None], 1), 0)
+    if ft is not None:
+        Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
+        gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
+    return Hdd, gd
+
+
 def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, inv_hdd, rows=None,
                   stride: int = 1):
     """Per-frame pieces of the reduced camera system: camera blocks [(H blocks, gradient, reduced gradient,
@@ -90,13 +100,8 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     al = align_lin(n, ld, st, data, tab, eps, rows)
     d_, p_ = al.w.shape
     wsum = jnp.sum(al.w, 0)  # (P,)
-    Hdd = wsum * jnp.sum(al.a * al.a, 0)
-    gd = jnp.sum(al.w * jnp.sum(al.r * al.a[None], 1), 0)
-    ft = None
-    if fl is not None:
-        ft = flow_blocks(n, ld, st, data, tab, fl, rows=rows)
-        Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
-        gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
+    ft = None if fl is None else flow_blocks(n, ld, st, data, tab, fl, rows=rows)
+    Hdd, gd = _depth_terms(al, ft)
     inv = inv_hdd(Hdd)  # (P,) damped; 0 where a depth is not eliminated
     x = inv * gd  # minus the depth-only step
     rr = jnp.concatenate([al.r, al.r - al.a[None] * x], 1)  # (D, 6, P) residuals before / after the depth step
@@ -104,22 +109,15 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     ps = w_s.shape[-1]
     ratio = p_ / ps
 
-    def features(a, phi, b):  # (D, 10, P') f = (a, dphi, b, 1)
-        return jnp.concatenate([jnp.broadcast_to(a[None], (d_, 3) + a.shape[1:]),
-                                jnp.broadcast_to(phi[None], (d_, 3) + a.shape[1:]), b,
-                                jnp.ones((d_, 1) + a.shape[1:], dt)], 1)
-
-    if stride == 1:  # one batched dot for the moments and the gradient moments (two cost 1.4x as much)
-        F = features(al.a, al.phi, al.b)
-        MG = jnp.einsum("dkp,dlp->dkl", F * al.w[:, None], jnp.concatenate([F, rr], 1))  # (D, 10, 16)
-        M, G = MG[..., :10], MG[..., 10:]
-    else:  # gradient moments over every pixel without the D-fold broadcasts of a and dphi
-        U = al.w[:, None] * rr
-        shared = jnp.concatenate([al.a, al.phi, jnp.ones((1, p_), dt)], 0)  # (7, P)
-        G7 = jnp.einsum("kp,dlp->dkl", shared, U)  # (D, 7, 6)
-        G = jnp.concatenate([G7[:, :6], jnp.einsum("dkp,dlp->dkl", al.b, U), G7[:, 6:]], 1)  # (D, 10, 6)
-        Fs = features(a_s, phi_s, b_s)
-        M = jnp.einsum("dkp,dlp->dkl", Fs * w_s[:, None], Fs)  # (D, 10, 10)
+    # gradient moments over every pixel, without the D-fold broadcasts of a and dphi
+    U = al.w[:, None] * rr
+    shared = jnp.concatenate([al.a, al.phi, jnp.ones((1, p_), dt)], 0)  # (7, P)
+    G7 = jnp.einsum("kp,dlp->dkl", shared, U)  # (D, 7, 6)
+    G = jnp.concatenate([G7[:, :6], jnp.einsum("dkp,dlp->dkl", al.b, U), G7[:, 6:]], 1)  # (D, 10, 6)
+    # Hessian moments on the Hessian pixels, f = (a, dphi, b, 1)
+    Fs = jnp.concatenate([jnp.broadcast_to(a_s[None], (d_, 3, ps)), jnp.broadcast_to(phi_s[None], (d_, 3, ps)), b_s,
+                          jnp.ones((d_, 1, ps), dt)], 1)  # (D, 10, P_s)
+    M = jnp.einsum("dkp,dlp->dkl", Fs * w_s[:, None], Fs)  # (D, 10, 10)
     C = jnp.asarray(ALIGN_C.reshape(30, 14), dt)
     Hc = [(M.reshape(d_, 100) @ jnp.asarray(ALIGN_CC, dt)).reshape(d_, 14, 14) * ratio]
     gc = [G[..., :3].reshape(d_, 30) @ C]
@@ -140,10 +138,10 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     if ft is not None:
         wd = ft.w * ft.d
         wdr = ft.w * (ft.d - ft.Jd * x)
-        g7 = jnp.einsum("dai,dik->dka", ft.E, flow_grad7(ft.J7, ((wd[:, 0], wd[:, 1]), (wdr[:, 0], wdr[:, 1]))))
+        g7 = jnp.einsum("dai,dik->dka", ft.E, flow_grad7(ft.fac, ((wd[:, 0], wd[:, 1]), (wdr[:, 0], wdr[:, 1]))))
         gc.append(g7[:, 0])
         gr.append(g7[:, 1])
-        J7 = materialize(flow_rows(ft.J7, sub), jnp.asarray(n) >= 0)  # (D, 7, 2 P_s): one buffer, 3 consumers
+        J7 = materialize(flow_rows(ft.fac, sub), jnp.asarray(n) >= 0)  # (D, 7, 2 P_s): one buffer, 3 consumers
         H7 = jnp.einsum("dip,djp->dij", J7 * sub(ft.w).reshape(d_, 1, -1), J7) * ratio
         Hc.append(jnp.einsum("dai,dij,dbj->dab", ft.E, H7, ft.E))
         # sum over the two flow components as two lane slices (a size-2 middle-axis reduction is slow)
@@ -170,8 +168,6 @@ def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLi
     fi = 6 * N
     pose_n = 6 * n + jnp.arange(6)
     al = align_lin(n, ld, st, data, tab, eps, rows)
-    Hdd = jnp.sum(al.w, 0) * jnp.sum(al.a * al.a, 0)
-    gd = jnp.sum(al.w * jnp.sum(al.r * al.a[None], 1), 0)
     d_ = e.shape[0]
     own_idx = jnp.concatenate([pose_n, jnp.array([fi])])
     ia = jnp.concatenate([jnp.broadcast_to(own_idx, (d_, 7)), 6 * N + 1 + 7 * e[:, None] + jnp.arange(7)], -1)
@@ -185,14 +181,15 @@ def _frame_backsub(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLi
           - B3[i] * v[:, 13, None] for i in range(3)]
     bdc = jnp.sum(al.w * dot3(A, Jv), 0)
     jj = jnp.sum(al.w * dot3(Jv, Jv), 0)
+    ft = None
     if fl is not None:
         i_f = jnp.concatenate([jnp.broadcast_to(pose_n, (d_, 6)), 6 * o[:, None] + jnp.arange(6),
                                jnp.full((d_, 1), fi)], -1)
         v7 = jnp.einsum("dai,da->di", flow_expansion(n, st, tab), dc_eff[i_f])  # (D, 7)
         ft = flow_blocks(n, ld, st, data, tab, fl, v7=v7, rows=rows)
-        Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
-        gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
-        Jcv = ft.J7  # (D, 2, P) = J7 v7
+    Hdd, gd = _depth_terms(al, ft)
+    if ft is not None:
+        Jcv = ft.Jv  # (D, 2, P) = J7 v7
         bdc = bdc + jnp.sum(ft.w * ft.Jd * Jcv, (0, 1))
         jj = jj + jnp.sum(ft.w * Jcv * Jcv, (0, 1))
     return Hdd, gd, bdc, jj
