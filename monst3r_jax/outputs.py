@@ -15,7 +15,7 @@ official viser visualizer and evo read them unchanged:
 | points.ply | all points with conf > min_conf_thr: xyz, rgb, label (0 static, 1 dynamic), conf |
 | reconstruction.npz | every array above in one file |
 | colmap/{cameras,images,points3D}.txt | static part as a COLMAP text model |
-| report.html, report_*.png | static report: trajectory top view, RGB/depth/mask/confidence strips |
+| report.html, report_trajectory.svg, report_frames.png | static report: trajectory top view, frame strips |
 """
 
 from __future__ import annotations
@@ -27,10 +27,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import PIL.Image
-from scipy.spatial.transform import Rotation
 
 from monst3r_jax.atomic import atomic_dir
-from monst3r_jax.eval.trajectory import read_intrinsics, read_tum, write_intrinsics, write_tum
+from monst3r_jax.eval.trajectory import read_intrinsics, read_tum, rotmat_to_quat_xyzw, write_intrinsics, write_tum
 
 
 @dataclasses.dataclass
@@ -59,6 +58,22 @@ def unproject_to_world(depths: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np
     y = (v[None] - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None] * depths
     cam = np.stack([x, y, depths], -1)  # (N, H, W, 3)
     return np.einsum("nij,nhwj->nhwi", c2w[:, :3, :3], cam) + c2w[:, None, None, :3, 3]
+
+
+def savez_mixed(path: pathlib.Path, arrays: dict, stored=()) -> None:
+    """An ``.npz`` (what ``np.load`` reads) whose members are deflated except those named in ``stored``.
+
+    Why: zlib gains little on the float maps (room_orbit: depths 0.85, init_conf 0.85, pts3d 0.91 of their
+    size) but took ~0.55 s of the ~0.8 s that ``np.savez_compressed`` spent on the file; images, cleaned
+    confidences and masks still shrink to 0.69 / 0.23 / 0.01."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_STORED if name in stored else zipfile.ZIP_DEFLATED
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
 
 
 def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
@@ -102,7 +117,7 @@ def write_colmap(folder: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb
         for i, k in enumerate(rec.intrinsics):
             f.write(f"{i + 1} PINHOLE {w} {h} {k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2] + 0.5:.6f} {k[1, 2] + 0.5:.6f}\n")
     w2c = np.linalg.inv(rec.c2w)
-    q = Rotation.from_matrix(w2c[:, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
+    q = rotmat_to_quat_xyzw(w2c[:, :3, :3])[:, [3, 0, 1, 2]]
     with open(folder / "images.txt", "w") as f:
         f.write("# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME\n# POINTS2D[] as (X, Y, POINT3D_ID)\n")
         for i in range(n):
@@ -113,30 +128,45 @@ def write_colmap(folder: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb
         pts, rgb = pts[np.sort(sel)], rgb[np.sort(sel)]
     with open(folder / "points3D.txt", "w") as f:
         f.write("# POINT3D_ID X Y Z R G B ERROR TRACK[]\n")
-        for i, (p, c) in enumerate(zip(pts, rgb)):
-            f.write(f"{i + 1} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {c[0]} {c[1]} {c[2]} 0\n")
+        # one % per block of rows (the C formatter, no per-row Python): 2.3x faster than a loop of f-strings;
+        # blocks bound the Python objects alive at once (~1.3 MB per 1000 rows)
+        for b0 in range(0, len(pts), 10_000):
+            p, c = np.asarray(pts[b0:b0 + 10_000], np.float64), np.asarray(rgb[b0:b0 + 10_000])
+            cols = [range(b0 + 1, b0 + len(p) + 1)] + [p[:, k].tolist() for k in range(3)]
+            cols += [c[:, k].tolist() for k in range(3)]
+            f.write(("%d %.6f %.6f %.6f %d %d %d 0\n" * len(p)) % tuple(v for row in zip(*cols) for v in row))
+
+
+def camera_cone(c2w: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """(5 + 1, 3) vertices and (8, 3) faces of a 4-sided cone: apex at the optical centre, base (radius
+    size / 2) a distance ``size`` along the camera's +z (viewing direction), in world coordinates."""
+    ang = np.arange(4) * (np.pi / 2)
+    local = np.concatenate([[[0.0, 0.0, 0.0]],
+                            np.stack([0.5 * size * np.cos(ang), 0.5 * size * np.sin(ang), np.full(4, size)], 1),
+                            [[0.0, 0.0, size]]])  # apex, base ring, base centre
+    # counter-clockwise seen from outside: normals point out of the cone
+    faces = np.array([[0, 1 + (k + 1) % 4, 1 + k] for k in range(4)] + [[5, 1 + k, 1 + (k + 1) % 4] for k in range(4)])
+    return local @ c2w[:3, :3].T + c2w[:3, 3], faces
+
+
+def glb_anchor(c2w0: np.ndarray) -> np.ndarray:
+    """(4, 4) world -> GLB transform of the official demo, inv(c2w_0 diag(1, -1, -1) R_y(180 deg)): frame 0's
+    camera at the origin, its x and y axes negated (a half turn about its viewing axis)."""
+    rot_y = np.diag([-1.0, 1.0, -1.0, 1.0])
+    return np.linalg.inv(c2w0 @ np.diag([1.0, -1.0, -1.0, 1.0]) @ rot_y)
 
 
 def write_glb(path: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb: np.ndarray, cam_size: float = 0.05):
-    """Point cloud + camera cones, re-anchored at frame 0 as the official demo does."""
-    import trimesh
+    """Point cloud + one camera cone per frame (coloured along viridis by frame index), re-anchored at frame 0
+    as the official demo does (`glb_anchor`)."""
+    from monst3r_jax.colormaps import colormap
+    from monst3r_jax.glb import write_glb as _write
 
-    scene = trimesh.Scene()
-    scene.add_geometry(trimesh.PointCloud(pts, colors=rgb))
-    import matplotlib
-
-    cmap = matplotlib.colormaps["viridis"]
-    for i, t in enumerate(rec.c2w):
-        cone = trimesh.creation.cone(radius=cam_size * 0.5, height=cam_size, sections=4)
-        cone.apply_translation([0, 0, -cam_size])  # apex at the optical centre, opening along +z
-        cone.apply_transform(np.diag([1.0, 1.0, -1.0, 1.0]))
-        color = (np.array(cmap(i / max(len(rec.c2w) - 1, 1)))[:3] * 255).astype(np.uint8)
-        cone.visual.face_colors = np.concatenate([color, [255]])
-        cone.apply_transform(t)
-        scene.add_geometry(cone)
-    rot_y = np.diag([-1.0, 1.0, -1.0, 1.0])  # 180 degrees about y
-    scene.apply_transform(np.linalg.inv(rec.c2w[0] @ np.diag([1.0, -1.0, -1.0, 1.0]) @ rot_y))
-    scene.export(str(path))
+    T = glb_anchor(np.asarray(rec.c2w[0], np.float64))
+    colors = colormap("viridis", np.arange(len(rec.c2w)) / max(len(rec.c2w) - 1, 1))
+    cones = [(*camera_cone(T @ c2w, cam_size), colors[i]) for i, c2w in enumerate(rec.c2w)]
+    world = np.asarray(pts, np.float64) @ T[:3, :3].T + T[:3, 3]
+    _write(path, points=[(world, np.asarray(rgb, np.uint8))] if len(world) else [], meshes=cones)
 
 
 def check_output_folder(out: str | os.PathLike, overwrite: bool = False) -> None:
@@ -182,12 +212,10 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
             write_colmap(tmp / "colmap", rec, world[static], rec.images[static])
 
     def npz(tmp):
-        # numpy's zlib level: level 1 was faster alone (0.62 vs 1.05 s) but not in this writer pool
-        # (2.53 vs 2.49 s), and its larger transient raised the align process's peak by ~20 MB
-        np.savez_compressed(tmp / "reconstruction.npz", images=rec.images, c2w=rec.c2w, intrinsics=rec.intrinsics,
-                            depths=rec.depths.astype(np.float32), conf=rec.conf.astype(np.float32),
-                            init_conf=rec.init_conf.astype(np.float32), dynamic_masks=dyn,
-                            pts3d=world.astype(np.float32))
+        arrays = dict(images=rec.images, c2w=rec.c2w, intrinsics=rec.intrinsics, depths=rec.depths.astype(np.float32),
+                      conf=rec.conf.astype(np.float32), init_conf=rec.init_conf.astype(np.float32),
+                      dynamic_masks=dyn, pts3d=world.astype(np.float32))
+        savez_mixed(tmp / "reconstruction.npz", arrays, stored=("depths", "init_conf", "pts3d"))
 
     def scene(tmp):
         if glb:

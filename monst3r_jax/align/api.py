@@ -80,13 +80,25 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
     use_flow = cfg.flow_loss_weight > 0
     self_masks = dynamic_masks is None and pairs.dynamic_masks is None and use_flow
     geometry = None
+    flow_job = None
     if self_masks and not parity:
         from monst3r_jax.align.masks import SELF_MASK_CONFIG, pair_geometries, robust_self_masks
 
         mask_cfg = dataclasses.replace(SELF_MASK_CONFIG, chunk=min(cfg.chunk_size, SELF_MASK_CONFIG.chunk))
         if pairs.flow_ij is None:
-            # the PairViewer half first and its programs dropped: its large program (~150 MB loaded) then
-            # never shares memory with the flows
+            if flow_backend is None:
+                # DIS flow (OpenCV, no GIL) on one worker thread beside the PairViewer half: that program's
+                # load is single-threaded, so the flow costs almost no wall time (room_orbit: -0.9 to -1.6 s,
+                # peak +10 MB; with 2 flow workers -1.3 s but +70 MB of peak)
+                from concurrent.futures import ThreadPoolExecutor
+
+                from monst3r_jax.flow import DISFlow
+
+                pool = ThreadPoolExecutor(max_workers=1)
+                flow_job = pool.submit(DISFlow(progress=progress, num_workers=1), pairs.images, pairs.edges)
+                pool.shutdown(wait=False)
+            # the PairViewer half before the mask votes, and its programs dropped: its large program (~150 MB
+            # loaded) then never shares memory with the votes
             t = time.perf_counter()
             geometry = pair_geometries(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
                                        mask_cfg.chunk, min_conf_thr=cfg.min_conf_thr)
@@ -94,12 +106,14 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
             _release(cfg)
     t = time.perf_counter()
     if use_flow and pairs.flow_ij is None:
-        from monst3r_jax.flow import DISFlow
+        if flow_job is not None:
+            fij, fji = flow_job.result()  # re-raises a failure of the flow thread here
+        else:
+            from monst3r_jax.flow import DISFlow
 
-        backend = flow_backend or DISFlow(progress=progress)
-        fij, fji = backend(pairs.images, pairs.edges)
+            fij, fji = (flow_backend or DISFlow(progress=progress))(pairs.images, pairs.edges)
         pairs = dataclasses.replace(pairs, flow_ij=flow_array(fij), flow_ji=flow_array(fji))
-        timings["flow"] = time.perf_counter() - t
+        timings["flow"] = time.perf_counter() - t  # with the flow thread: only the wait for it
         release_memory()
         t = time.perf_counter()
     if dynamic_masks is None:

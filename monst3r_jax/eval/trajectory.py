@@ -17,11 +17,41 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from monst3r_jax.atomic import atomic_write_text
 
 QUAT_ORDERS = ("wxyz", "xyzw")
+
+
+def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions, scalar last, scalar part >= 0 (float64).
+
+    Numpy only (scipy's ``Rotation`` costs ~0.3 s to import and these files are written in every run). Each
+    matrix uses the best-conditioned of the four standard formulas: the one whose 4 |q_k|^2 (1 + trace, or
+    1 + 2 R_kk - trace) is largest, so no division is by a small number."""
+    R = np.asarray(R, np.float64)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    d = np.diagonal(R, axis1=-2, axis2=-1)
+    cand = np.stack([1 + 2 * d[..., 0] - tr, 1 + 2 * d[..., 1] - tr, 1 + 2 * d[..., 2] - tr, 1 + tr], -1)
+    k = np.argmax(cand, -1)  # (...,) 0, 1, 2: x, y, z largest; 3: w largest
+    s = 2.0 * np.sqrt(np.maximum(np.take_along_axis(cand, k[..., None], -1)[..., 0], 1e-300))  # 4 |q_k|
+    r = lambda i, j: R[..., i, j]  # noqa: E731
+    qx = np.stack([s / 4, (r(0, 1) + r(1, 0)) / s, (r(0, 2) + r(2, 0)) / s, (r(2, 1) - r(1, 2)) / s], -1)
+    qy = np.stack([(r(0, 1) + r(1, 0)) / s, s / 4, (r(1, 2) + r(2, 1)) / s, (r(0, 2) - r(2, 0)) / s], -1)
+    qz = np.stack([(r(0, 2) + r(2, 0)) / s, (r(1, 2) + r(2, 1)) / s, s / 4, (r(1, 0) - r(0, 1)) / s], -1)
+    qw = np.stack([(r(2, 1) - r(1, 2)) / s, (r(0, 2) - r(2, 0)) / s, (r(1, 0) - r(0, 1)) / s, s / 4], -1)
+    q = np.choose(k[..., None], [qx, qy, qz, qw])
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:] < 0, -q, q)
+
+
+def quat_xyzw_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions, scalar last (normalised here) -> (..., 3, 3) rotation matrices (float64)."""
+    q = np.asarray(q, np.float64)
+    x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
 def _check_order(quat_order: str) -> None:
@@ -45,8 +75,7 @@ def c2w_to_tum_rows(c2w: np.ndarray, quat_order: str = "wxyz") -> np.ndarray:
     """
     _check_order(quat_order)
     c2w = _check_c2w(c2w)
-    xyzw = Rotation.from_matrix(c2w[:, :3, :3]).as_quat()  # (N,4) scalar last
-    xyzw = np.where(xyzw[:, 3:4] < 0, -xyzw, xyzw)
+    xyzw = rotmat_to_quat_xyzw(c2w[:, :3, :3])  # (N,4) scalar last, scalar >= 0
     q = xyzw if quat_order == "xyzw" else xyzw[:, [3, 0, 1, 2]]
     return np.concatenate([c2w[:, :3, 3], q], axis=1)
 
@@ -63,7 +92,7 @@ def tum_rows_to_c2w(rows: np.ndarray, quat_order: str = "wxyz") -> np.ndarray:
         raise ValueError("TUM rows contain a zero or non-finite quaternion")
     xyzw = q if quat_order == "xyzw" else q[:, [1, 2, 3, 0]]
     out = np.tile(np.eye(4), (len(rows), 1, 1))
-    out[:, :3, :3] = Rotation.from_quat(xyzw / norm[:, None]).as_matrix()
+    out[:, :3, :3] = quat_xyzw_to_rotmat(xyzw / norm[:, None])
     out[:, :3, 3] = rows[:, :3]
     return out
 

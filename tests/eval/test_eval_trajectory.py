@@ -88,3 +88,25 @@ def test_reader_errors(tmp_path):
         read_tum(p, quat_order="wxzy")
     with pytest.raises(ValueError, match=r"\(N,4,4\)"):
         write_tum(tmp_path / "x.txt", np.eye(4))
+
+
+def test_numpy_quaternions_match_scipy_including_half_turns():
+    from scipy.spatial.transform import Rotation
+
+    from monst3r_jax.eval.trajectory import quat_xyzw_to_rotmat, rotmat_to_quat_xyzw
+
+    rots = Rotation.random(500, random_state=3)
+    # the branches other than "1 + trace largest": half turns about the axes and near them, and the identity
+    axes = np.concatenate([np.eye(3), np.random.default_rng(4).normal(size=(20, 3))])
+    half = Rotation.from_rotvec((np.pi - 1e-9) * axes / np.linalg.norm(axes, axis=1, keepdims=True))
+    R = np.concatenate([rots.as_matrix(), half.as_matrix(), np.eye(3)[None], Rotation.from_rotvec(
+        [[np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi]]).as_matrix()])
+    q = rotmat_to_quat_xyzw(R)
+    ref = Rotation.from_matrix(R).as_quat()
+    ref = np.where(ref[:, 3:] < 0, -ref, ref)
+    # q and -q are one rotation; at a half turn (w = 0) either sign is right
+    err = np.minimum(np.abs(q - ref).max(1), np.abs(q + ref).max(1))
+    assert err.max() < 1e-12 and (q[:, 3] >= 0).all()
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(quat_xyzw_to_rotmat(q), R, atol=1e-12)
+    np.testing.assert_allclose(quat_xyzw_to_rotmat(ref * 3.0), R, atol=1e-12)  # normalised on the way in

@@ -100,13 +100,55 @@ def test_refuses_overwrite_and_is_atomic(tmp_path, monkeypatch):
 
 
 def test_report_written(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    from monst3r_jax.colormaps import colormap, normalise
+    from monst3r_jax.report import _strip_indices, frames_mosaic
+
     rec = _rec(n=4)
     rec.meta = {"pairs": 12}
     out = write_output_folder(tmp_path / "o", rec)
     page = (out / "report.html").read_text()
-    assert "report_trajectory.png" in page and "<td>pairs</td><td>12</td>" in page
-    img = np.asarray(PIL.Image.open(out / "report_frames.png"))
-    assert img.shape[0] > 100 and img.std() > 0  # a real picture, not blank
+    assert "report_trajectory.svg" in page and "report_frames.png" in page and "<td>pairs</td><td>12</td>" in page
+    # the top view: circle centres are an equal-scale map of (x, z), z up the page
+    svg = ET.parse(out / "report_trajectory.svg").getroot()
+    cams = sorted((c for c in svg.iter() if c.get("class") == "cam"), key=lambda c: int(c.get("data-frame")))
+    cxy = np.array([[float(c.get("cx")), float(c.get("cy"))] for c in cams])
+    xz = rec.c2w[:, [0, 2], 3]
+    A = np.c_[xz, np.ones(4)]
+    sol_x = np.linalg.lstsq(A, cxy[:, 0], rcond=None)[0]
+    sol_y = np.linalg.lstsq(A, cxy[:, 1], rcond=None)[0]
+    np.testing.assert_allclose(A @ sol_x, cxy[:, 0], atol=0.02)  # affine (2-decimal coordinates)
+    np.testing.assert_allclose(A @ sol_y, cxy[:, 1], atol=0.02)
+    assert sol_x[0] > 0 and abs(sol_x[1]) < 1e-4 * sol_x[0] and abs(sol_y[0]) < 1e-4 * sol_x[0]
+    np.testing.assert_allclose(-sol_y[1], sol_x[0], rtol=1e-3)
+    # the frame strip: tiles are the images and colour-mapped maps, exactly
+    img = np.asarray(PIL.Image.open(out / "report_frames.png").convert("RGB"))
+    np.testing.assert_array_equal(img, frames_mosaic(rec, _strip_indices(4)))
+    h, w = rec.depths.shape[1:]
+    np.testing.assert_array_equal(img[18:18 + h, 110:110 + w], rec.images[0])
+    y1 = 18 + (h + 4)
+    np.testing.assert_array_equal(img[y1:y1 + h, 110:110 + w], colormap("turbo", normalise(rec.depths[0])))
+    y2 = 18 + 2 * (h + 4)
+    np.testing.assert_array_equal(img[y2 + 5, 110 + 7], (0.5 * rec.images[0, 5, 7] + [127.5, 0, 0]).astype(np.uint8))
+    np.testing.assert_array_equal(img[y2 + 4, 110 + 7], rec.images[0, 4, 7])  # off the mask: unchanged
+
+
+def test_colormaps_match_matplotlib():
+    import matplotlib as mpl
+
+    from monst3r_jax.colormaps import colormap, normalise
+
+    x = np.linspace(0, 1, 1001)
+    for name in ("turbo", "magma", "viridis"):
+        ref = mpl.colormaps[name](x)[:, :3] * 255
+        assert np.abs(colormap(name, x).astype(float) - ref).max() <= 8.5, name
+    np.testing.assert_array_equal(colormap("magma", [np.nan, -1.0, 2.0]), colormap("magma", [0.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="unknown colour map 'jet'"):
+        colormap("jet", x)
+    v = np.r_[np.arange(101.0), np.inf]
+    np.testing.assert_allclose(normalise(v)[[1, 99]], [0.0, 1.0])  # 1st / 99th percentile of the finite values
+    assert (normalise(np.full(5, 3.0)) == 0).all()
 
 
 def test_align_command_refuses_a_non_empty_output_before_any_work(tmp_path, monkeypatch, capsys):
@@ -120,3 +162,19 @@ def test_align_command_refuses_a_non_empty_output_before_any_work(tmp_path, monk
     assert main(["align", "--pairs", str(tmp_path / "missing.npz"), "--output", str(out)]) == 2
     assert f"output folder {out} exists and is not empty" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "x"
+
+
+def test_colmap_points_across_write_blocks(tmp_path):
+    rec = _rec()
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(25_003, 3)).astype(np.float32)  # three 10k-row blocks, the last one partial
+    rgb = rng.integers(0, 256, (25_003, 3), dtype=np.uint8)
+    outputs.write_colmap(tmp_path / "colmap", rec, pts, rgb)
+    rows = np.loadtxt(tmp_path / "colmap" / "points3D.txt", comments="#")
+    assert rows.shape == (25_003, 8)
+    np.testing.assert_array_equal(rows[:, 0], np.arange(1, 25_004))
+    np.testing.assert_allclose(rows[:, 1:4], pts, atol=5e-7)  # '%.6f'
+    np.testing.assert_array_equal(rows[:, 4:7], rgb)
+    assert (rows[:, 7] == 0).all()
+    cams = (tmp_path / "colmap" / "cameras.txt").read_text().splitlines()[1].split()
+    assert cams[1:4] == ["PINHOLE", "24", "16"] and float(cams[6]) == 12.5  # cx + 0.5 (pixel-centre convention)
