@@ -138,8 +138,8 @@ def write_colmap(folder: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb
 
 
 def camera_cone(c2w: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
-    """(5 + 1, 3) vertices and (8, 3) faces of a 4-sided cone: apex at the optical centre, base (radius
-    size / 2) a distance ``size`` along the camera's +z (viewing direction), in world coordinates."""
+    """(6, 3) vertices (apex, 4 base corners, base centre) and (8, 3) faces of a 4-sided cone in world
+    coordinates: apex at the optical centre, base (radius size / 2) at ``size`` along the camera's +z."""
     ang = np.arange(4) * (np.pi / 2)
     local = np.concatenate([[[0.0, 0.0, 0.0]],
                             np.stack([0.5 * size * np.cos(ang), 0.5 * size * np.sin(ang), np.full(4, size)], 1),
