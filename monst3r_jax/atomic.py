@@ -15,7 +15,7 @@ import tempfile
 import uuid
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_dir", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_dir", "atomic_write_text", "refuse_non_empty"]
 
 
 @contextlib.contextmanager
@@ -35,6 +35,18 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def refuse_non_empty(path: str | os.PathLike, overwrite: bool, what: str = "output folder",
+                     hint: str = "use --overwrite", error: type[Exception] = FileExistsError) -> None:
+    """Raise ``error`` when ``path`` exists and is a file or a non-empty folder, unless ``overwrite`` (a
+    file is refused even then: a folder writer never replaces one). Called before the work, so a taken
+    destination fails in a second rather than after the run."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise error(f"{what} {path} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise error(f"{what} {path} exists and is not empty ({hint})")
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

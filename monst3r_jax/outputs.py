@@ -28,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import PIL.Image
 
-from monst3r_jax.atomic import atomic_dir
+from monst3r_jax.atomic import atomic_dir, refuse_non_empty
 from monst3r_jax.eval.trajectory import read_intrinsics, read_tum, rotmat_to_quat_xyzw, write_intrinsics, write_tum
 
 
@@ -172,9 +172,7 @@ def write_glb(path: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb: np.
 def check_output_folder(out: str | os.PathLike, overwrite: bool = False) -> None:
     """Raise FileExistsError when ``out`` exists and is not an empty folder, unless ``overwrite``. The
     commands call it before their work, so a bad ``--output`` fails in a second rather than after the run."""
-    out = pathlib.Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise FileExistsError(f"output folder {out} exists and is not empty (use --overwrite)")
+    refuse_non_empty(out, overwrite)
 
 
 def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: bool = False,

@@ -41,3 +41,22 @@ def test_atomic_dir_swaps_in_the_new_folder_and_keeps_the_old_one_on_failure(tmp
         (tmp / "w.txt").write_text("3")
     assert sorted(p.name for p in out.iterdir()) == ["w.txt"]  # replaced as a whole, not merged
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # the old version and temporaries are gone
+
+
+def test_refuse_non_empty(tmp_path):
+    from monst3r_jax.atomic import refuse_non_empty
+
+    refuse_non_empty(tmp_path / "missing", overwrite=False)  # a new folder: fine
+    (tmp_path / "empty").mkdir()
+    refuse_non_empty(tmp_path / "empty", overwrite=False)
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "x").write_text("x")
+    with pytest.raises(FileExistsError, match=f"output folder {full} exists and is not empty \\(use --overwrite\\)"):
+        refuse_non_empty(full, overwrite=False)
+    refuse_non_empty(full, overwrite=True)
+    f = tmp_path / "file"
+    f.write_text("x")
+    for overwrite in (False, True):  # a folder writer never replaces a file
+        with pytest.raises(KeyError, match="is not a folder"):
+            refuse_non_empty(f, overwrite, what="checkpoint folder", error=KeyError)

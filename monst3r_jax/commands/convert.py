@@ -26,12 +26,12 @@ def run(args) -> int:
     import jax
     import numpy as np
 
+    from monst3r_jax.atomic import refuse_non_empty
     from monst3r_jax.io.checkpoint import CheckpointError, load_model, save_model
 
     out = Path(args.out)
     # fail before the (slow) conversion when the destination is taken
-    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
-        raise CheckpointError(f"{out}: folder exists and is not empty (pass --overwrite)")
+    refuse_non_empty(out, args.overwrite, "checkpoint folder", "pass --overwrite", CheckpointError)
     model, params = load_model(args.source, inference=not args.eval_mode)
     dest = save_model(out, model, params, overwrite=args.overwrite)
     n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))

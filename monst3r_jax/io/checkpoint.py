@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from monst3r_jax.atomic import atomic_dir
+from monst3r_jax.atomic import atomic_dir, refuse_non_empty
 from monst3r_jax.config import ModelConfig
 from monst3r_jax.io import hf
 from monst3r_jax.io.model_kwargs import config_from_checkpoint, parse_constructor_string
@@ -219,10 +219,7 @@ def save_model(path: str | os.PathLike, model: Any, params: Any, overwrite: bool
     import orbax.checkpoint as ocp
 
     dest = Path(path).absolute()
-    if dest.exists() and not dest.is_dir():
-        raise CheckpointError(f"{dest}: exists and is not a folder")
-    if dest.is_dir() and any(dest.iterdir()) and not overwrite:
-        raise CheckpointError(f"{dest}: folder exists and is not empty (pass overwrite=True / --overwrite)")
+    refuse_non_empty(dest, overwrite, "checkpoint folder", "pass overwrite=True / --overwrite", CheckpointError)
     config = getattr(model, "config", model)
     if not isinstance(config, ModelConfig):
         raise CheckpointError(f"save_model needs a model with a ModelConfig .config, got {type(model).__name__}")
