@@ -82,7 +82,7 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
     geometry = None
     flow_job = None
     if self_masks and not parity:
-        from monst3r_jax.align.masks import SELF_MASK_CONFIG, pair_geometries, robust_self_masks
+        from monst3r_jax.align.masks import PAIR_VIEWER_CHUNK, SELF_MASK_CONFIG, pair_geometries, robust_self_masks
 
         mask_cfg = dataclasses.replace(SELF_MASK_CONFIG, chunk=min(cfg.chunk_size, SELF_MASK_CONFIG.chunk))
         if pairs.flow_ij is None:
@@ -101,7 +101,7 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
             # loaded) then never shares memory with the votes
             t = time.perf_counter()
             geometry = pair_geometries(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
-                                       mask_cfg.chunk, min_conf_thr=cfg.min_conf_thr)
+                                       min(mask_cfg.chunk, PAIR_VIEWER_CHUNK), min_conf_thr=cfg.min_conf_thr)
             timings["dynamic_masks"] = time.perf_counter() - t
             _release(cfg)
     t = time.perf_counter()

@@ -83,6 +83,10 @@ class GlobalMaskConfig:
 # the initial (pairwise) masks use the same test; PairViewer geometry is noisier, and these defaults keep them
 # precise (they are OR-ed into the updated masks), see BENCHMARKS.md
 SELF_MASK_CONFIG = GlobalMaskConfig()
+# pairs per PairViewer call in `pair_geometries`: its PnP-RANSAC temporaries grow with it. 2 instead of 4 lowered
+# the align process's peak (room_orbit, DIS flow running beside it) from 768-796 to 762-775 MB at the same
+# speed; the results do not depend on it (each pair is solved on its own, with its own fixed key)
+PAIR_VIEWER_CHUNK = 2
 
 
 class GlobalMasks(NamedTuple):
@@ -300,8 +304,8 @@ class PairGeometry(NamedTuple):
     c2w_j: np.ndarray  # (P, 4, 4)
 
 
-def pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, chunk: int = 4, pnp: str = "jax",
-                    min_conf_thr: float = 3.0) -> PairGeometry:
+def pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, chunk: int = PAIR_VIEWER_CHUNK,
+                    pnp: str = "jax", min_conf_thr: float = 3.0) -> PairGeometry:
     """The first half of :func:`robust_self_masks`, which needs no optical flow: PairViewer per forward edge.
 
     pred*: (E, H, W[, 3]) in the symmetrised make_pairs layout (edge e + E/2 = reverse of e). Run it before the
@@ -345,8 +349,8 @@ def robust_self_masks(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, flow_
         raise ValueError(f"robust_self_masks: need {2 * half} predictions and flows ({2 * half}, 2, H, W); got "
                          f"{np.shape(pred1_pts)}, {fij.shape}, {fji.shape}")
     if geometry is None:
-        geometry = pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges, cfg.chunk, pnp,
-                                   min_conf_thr)
+        geometry = pair_geometries(pred1_pts, pred1_conf, pred2_pts, pred2_conf, edges,
+                                   min(cfg.chunk, PAIR_VIEWER_CHUNK), pnp, min_conf_thr)
     if geometry.depth_i.shape != (half, H, W):
         raise ValueError(f"robust_self_masks: geometry depths {geometry.depth_i.shape}, need ({half}, {H}, {W})")
     idx, use_i, use_j = directed_maps(fwd, n_frames, cfg.max_offset)

@@ -53,3 +53,14 @@ def test_a_failing_flow_thread_raises_in_the_caller(monkeypatch):
     monkeypatch.setattr(DISFlow, "__call__", boom)
     with pytest.raises(RuntimeError, match="flow boom"):
         prepare_flow_and_masks(_pairs(), AlignConfig(), False, None, None, False, {})
+
+
+def test_pair_geometries_do_not_depend_on_the_chunk():
+    """`PAIR_VIEWER_CHUNK` is a memory setting only: every pair is solved on its own (own fixed RANSAC key)."""
+    from monst3r_jax.align.masks import pair_geometries
+
+    p = _pairs()
+    a = pair_geometries(p.pts1, p.conf1, p.pts2, p.conf2, p.edges, chunk=2)
+    b = pair_geometries(p.pts1, p.conf1, p.pts2, p.conf2, p.edges, chunk=4)  # 6 pairs: one padded chunk
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
