@@ -22,7 +22,7 @@ def _subsample(mask: np.ndarray, max_points: int, rng: np.random.Generator) -> n
 def build_scene(server, rec: Reconstruction, conf_threshold: float = 1.105, max_static_points: int = 300_000,
                 point_size: float = 0.004):
     """Populate a `viser.ViserServer` with `rec`; returns the GUI handles (time, conf)."""
-    from scipy.spatial.transform import Rotation
+    from monst3r_jax.eval.trajectory import rotmat_to_quat_xyzw
 
     n, h, w = rec.depths.shape
     world = rec.world_points().reshape(n, h * w, 3).astype(np.float32)
@@ -30,7 +30,7 @@ def build_scene(server, rec: Reconstruction, conf_threshold: float = 1.105, max_
     dyn = rec.dynamic_masks.reshape(n, h * w)
     conf = rec.conf.reshape(n, h * w)
     rng = np.random.default_rng(0)
-    wxyz = Rotation.from_matrix(rec.c2w[:, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
+    wxyz = rotmat_to_quat_xyzw(rec.c2w[:, :3, :3])[:, [3, 0, 1, 2]]
     fov = 2 * np.arctan2(h / 2, rec.intrinsics[:, 1, 1])
 
     gui_time = server.gui.add_slider("frame", min=0, max=n - 1, step=1, initial_value=0)

@@ -26,9 +26,11 @@ QUAT_ORDERS = ("wxyz", "xyzw")
 def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions, scalar last, scalar part >= 0 (float64).
 
-    Numpy only (scipy's ``Rotation`` costs ~0.3 s to import and these files are written in every run). Each
-    matrix uses the best-conditioned of the four standard formulas: the one whose 4 |q_k|^2 (1 + trace, or
-    1 + 2 R_kk - trace) is largest, so no division is by a small number."""
+    The float64 numpy twin of `geometry.rotation.rotmat_to_quat_xyzw` (JAX, float32 unless x64 is on, which
+    would round the 17-digit TUM rows) for the file writers and the viewer, which run without JAX; and no
+    scipy ``Rotation`` (~0.3 s to import in every run). Each matrix uses the best-conditioned of the four
+    standard formulas: the one whose 4 |q_k|^2 (1 + trace, or 1 + 2 R_kk - trace) is largest, so no division
+    is by a small number. Sign: scalar part >= 0 (the JAX one follows roma's convention instead)."""
     R = np.asarray(R, np.float64)
     tr = np.trace(R, axis1=-2, axis2=-1)
     d = np.diagonal(R, axis1=-2, axis2=-1)
@@ -46,7 +48,8 @@ def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 
 def quat_xyzw_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions, scalar last (normalised here) -> (..., 3, 3) rotation matrices (float64)."""
+    """(..., 4) quaternions, scalar last (normalised here) -> (..., 3, 3) rotation matrices (float64); the
+    numpy twin of `geometry.rotation.quat_xyzw_to_rotmat` (see `rotmat_to_quat_xyzw`)."""
     q = np.asarray(q, np.float64)
     x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
     return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
@@ -92,7 +95,7 @@ def tum_rows_to_c2w(rows: np.ndarray, quat_order: str = "wxyz") -> np.ndarray:
         raise ValueError("TUM rows contain a zero or non-finite quaternion")
     xyzw = q if quat_order == "xyzw" else q[:, [1, 2, 3, 0]]
     out = np.tile(np.eye(4), (len(rows), 1, 1))
-    out[:, :3, :3] = quat_xyzw_to_rotmat(xyzw / norm[:, None])
+    out[:, :3, :3] = quat_xyzw_to_rotmat(xyzw)  # normalises
     out[:, :3, 3] = rows[:, :3]
     return out
 
