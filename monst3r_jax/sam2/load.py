@@ -1,0 +1,216 @@
+"""SAM2.1 checkpoints: the released ``.pt`` (torch-free, restricted unpickler) and orbax folders.
+
+``load_sam2(source, config)`` -> ``(SAM2(cfg), variables)``. A ``.pt`` is ``{'model': state_dict}`` (a bare
+state_dict is accepted too); every key must be in the merged spec of ``keys_encoder.encoder_spec`` and
+``keys_video.video_spec`` with its exact shape, as the official loader is strict. An orbax folder from
+``save_sam2`` holds ``sam2_config.json`` and ``variables/`` and carries its own config. Every problem is a
+one-line ``CheckpointError`` naming the file and the key (with both shapes for a wrong shape).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from monst3r_jax.atomic import atomic_dir, refuse_non_empty
+from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
+from monst3r_jax.sam2.config import SAM2Config, sam2_config
+from monst3r_jax.sam2.keys_encoder import Spec, encoder_spec, to_flax, to_torch
+
+__all__ = ["CONFIG_FILE", "CheckpointError", "full_spec", "load_sam2", "save_sam2", "state_dict_to_variables",
+           "variables_to_state_dict"]
+
+CONFIG_FILE = "sam2_config.json"
+VARIABLES_DIR = "variables"
+
+
+def full_spec(cfg: SAM2Config) -> Spec:
+    """encoder_spec ∪ video_spec: every key of the released state_dict."""
+    from monst3r_jax.sam2.keys_video import video_spec
+
+    enc, vid = encoder_spec(cfg), video_spec(cfg)
+    both = sorted(set(enc) & set(vid))
+    if both:
+        raise RuntimeError(f"SAM2 specs overlap on {both[:3]}")
+    return {**enc, **vid}
+
+
+def _preview(keys: list[str], n: int = 3) -> str:
+    return ", ".join(keys[:n]) + (f", ... ({len(keys)} in all)" if len(keys) > n else "")
+
+
+def _set(tree: dict, path: tuple[str, ...], value: Any) -> None:
+    for p in path[:-1]:
+        tree = tree.setdefault(p, {})
+    tree[path[-1]] = value
+
+
+def _get(tree: Any, path: tuple[str, ...]) -> Any:
+    for p in path:
+        tree = tree[p]
+    return tree
+
+
+def state_dict_to_variables(sd: dict[str, Any], spec: Spec, source: str = "state_dict",
+                            prefix: str = "") -> dict:
+    """torch names -> nested flax variables (float32 numpy). ``prefix`` restricts the check to keys starting
+    with it (e.g. 'image_encoder.' to convert the encoder alone); raises CheckpointError (one line)."""
+    keys = {k for k in sd if k.startswith(prefix)}
+    unknown, missing = sorted(keys - set(spec)), sorted(set(spec) - keys)
+    if not any(k.startswith("image_encoder.trunk.") for k in keys):
+        raise CheckpointError(f"{source}: not a SAM2 checkpoint (no 'image_encoder.trunk.*' keys; "
+                              f"{len(keys)} keys such as {_preview(sorted(keys))})")
+    if unknown:
+        raise CheckpointError(f"{source}: unexpected key {unknown[0]} for this SAM2 config "
+                              f"({len(unknown)} unexpected: {_preview(unknown)})")
+    if missing:
+        raise CheckpointError(f"{source}: missing key {missing[0]} ({len(missing)} missing: {_preview(missing)})")
+    out: dict = {}
+    for name, (shape, kind, path) in spec.items():
+        w = sd[name]
+        if not isinstance(w, np.ndarray) or not (w.dtype.kind == "f" or w.dtype.name == "bfloat16"):
+            raise CheckpointError(f"{source}: {name} is not a float tensor ({type(w).__name__})")
+        if tuple(w.shape) != tuple(shape):
+            raise CheckpointError(f"{source}: {name} has shape {tuple(w.shape)}, the config needs {tuple(shape)} "
+                                  "(a checkpoint of another SAM2 size? pass its config)")
+        _set(out, path, to_flax(kind, np.asarray(w, np.float32)))
+    return out
+
+
+def variables_to_state_dict(variables: Any, spec: Spec) -> dict[str, np.ndarray]:
+    """Inverse of ``state_dict_to_variables`` (released names and layouts, float32)."""
+    out = {}
+    for name, (shape, kind, path) in spec.items():
+        try:
+            w = np.asarray(_get(variables, path), np.float32)
+        except (KeyError, TypeError):
+            raise CheckpointError(f"variables lack {'/'.join(path)} (torch {name})") from None
+        out[name] = to_torch(kind, w)
+        if out[name].shape != tuple(shape):
+            raise CheckpointError(f"{name}: variables give shape {out[name].shape}, expected {tuple(shape)}")
+    return out
+
+
+def _flatten(tree: Any, prefix: tuple = ()) -> dict[tuple, Any]:
+    if hasattr(tree, "items"):
+        out: dict = {}
+        for k, v in tree.items():
+            out.update(_flatten(v, prefix + (k,)))
+        return out
+    return {prefix: tree}
+
+
+def abstract_variables(model: Any) -> dict:
+    """Shapes of ``model.init`` (jax.eval_shape: nothing is computed or allocated)."""
+    import jax
+
+    from monst3r_jax.sam2.model import init_args
+
+    return jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), *init_args(model.cfg)))
+
+
+def _check_against(variables: dict, abstract: dict, source: str) -> None:
+    have = {k: tuple(np.shape(v)) for k, v in _flatten(variables).items()}
+    want = {k: tuple(v.shape) for k, v in _flatten(abstract).items()}
+    if have != want:
+        miss, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+        bad = sorted(k for k in set(want) & set(have) if want[k] != have[k])
+        what = (f"missing {'/'.join(miss[0])}" if miss else f"unexpected {'/'.join(extra[0])}" if extra
+                else f"{'/'.join(bad[0])}: {have[bad[0]]} vs model {want[bad[0]]}")
+        raise CheckpointError(f"{source}: variables do not fit the SAM2 model ({what})")
+
+
+def _model(cfg: SAM2Config):
+    from monst3r_jax.sam2.model import SAM2
+
+    return SAM2(cfg)
+
+
+def _state_dict_of(obj: Any, source: str) -> dict:
+    if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
+        obj = obj["model"]
+    if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):
+        raise CheckpointError(f"{source}: expected {{'model': state_dict}} or a state_dict, got "
+                              f"{type(obj).__name__}")
+    return obj
+
+
+def load_sam2(checkpoint: str | os.PathLike, config: str | os.PathLike | SAM2Config = "sam2.1_hiera_l",
+              dtype: str | None = None) -> tuple[Any, dict]:
+    """``(SAM2(cfg), variables)`` from a released ``.pt`` (``config``: a variant name, a yaml path or a
+    ``SAM2Config``) or from an orbax folder written by ``save_sam2`` (its own config; ``config`` ignored).
+    ``dtype`` overrides the compute dtype (parameters stay float32)."""
+    import jax
+    import jax.numpy as jnp
+
+    src = os.fspath(checkpoint)
+    p = Path(src)
+    if p.is_dir():
+        cfg, variables = _read_orbax(p, dtype)
+        return _model(cfg), variables
+    try:
+        cfg = sam2_config(config)
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
+    if dtype is not None:
+        cfg = cfg.replace(dtype=dtype)
+    sd = _state_dict_of(load_torch_file(src), src)
+    variables = state_dict_to_variables(sd, full_spec(cfg), src)
+    model = _model(cfg)
+    _check_against(variables, abstract_variables(model), src)
+    return model, jax.tree.map(jnp.asarray, variables)
+
+
+def _read_orbax(folder: Path, dtype: str | None) -> tuple[SAM2Config, dict]:
+    import orbax.checkpoint as ocp
+
+    cfg_file, vdir = folder / CONFIG_FILE, (folder / VARIABLES_DIR).absolute()
+    if not cfg_file.is_file() or not vdir.is_dir():
+        raise CheckpointError(f"{folder}: not a SAM2 orbax folder ({CONFIG_FILE} + {VARIABLES_DIR}/ expected)")
+    try:
+        cfg = SAM2Config.from_dict(json.loads(cfg_file.read_text(encoding="utf-8"))).validate()
+    except (OSError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{cfg_file}: invalid SAM2 config ({str(e).splitlines()[0]})") from None
+    if dtype is not None:
+        cfg = cfg.replace(dtype=dtype)
+    abstract = abstract_variables(_model(cfg))
+    ckptr = ocp.StandardCheckpointer()
+    try:
+        saved = ckptr.metadata(vdir)
+        _check_against(getattr(saved, "item_metadata", saved), abstract, str(folder))
+        return cfg, ckptr.restore(vdir, abstract)
+    except CheckpointError:
+        raise
+    except Exception as e:  # orbax/tensorstore raise many types for damaged folders
+        msg = str(e).splitlines()[0] if str(e) else ""
+        raise CheckpointError(f"{folder}: cannot restore SAM2 variables ({type(e).__name__}: {msg})") from None
+    finally:
+        ckptr.close()
+
+
+def save_sam2(path: str | os.PathLike, model: Any, variables: dict, overwrite: bool = False) -> Path:
+    """Write ``path/`` = ``sam2_config.json`` + ``variables/`` (orbax), atomically; a non-empty ``path`` is
+    refused unless ``overwrite``."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    dest = Path(path).absolute()
+    refuse_non_empty(dest, overwrite, "SAM2 checkpoint folder", "pass overwrite=True", CheckpointError)
+    cfg = getattr(model, "cfg", None)
+    if not isinstance(cfg, SAM2Config):
+        raise CheckpointError(f"save_sam2 needs a SAM2 model (with a SAM2Config .cfg), got {type(model).__name__}")
+    arrays = jax.tree.map(np.asarray, variables)
+    _check_against(arrays, abstract_variables(model), "save_sam2")
+    ckptr = ocp.StandardCheckpointer()
+    with atomic_dir(dest) as tmp:
+        try:
+            (tmp / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=1) + "\n", encoding="utf-8")
+            ckptr.save(tmp / VARIABLES_DIR, arrays)
+            ckptr.wait_until_finished()
+        finally:
+            ckptr.close()
+    return dest
