@@ -14,7 +14,7 @@ _EXPORTS = {
     "sam2_config": "monst3r_jax.sam2.config",
     "load_sam2": "monst3r_jax.sam2.load",
     "save_sam2": "monst3r_jax.sam2.load",
-    "refine_dynamic_masks": "monst3r_jax.sam2.predictor",
+    "refine_dynamic_masks": "monst3r_jax.sam2.refine",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -60,25 +60,32 @@ def state_dict_to_variables(sd: dict[str, Any], spec: Spec, source: str = "state
     """torch names -> nested flax variables (float32 numpy). ``prefix`` restricts the check to keys starting
     with it (e.g. 'image_encoder.' to convert the encoder alone); raises CheckpointError (one line)."""
     keys = {k for k in sd if k.startswith(prefix)}
+    _require_sam2(keys, source)
+    for name in (n for n in spec if n in keys):  # a wrong size first: it names the config to pass
+        shape = tuple(np.shape(sd[name]))
+        if shape != tuple(spec[name][0]):
+            raise CheckpointError(f"{source}: {name} has shape {shape}, the config needs {tuple(spec[name][0])} "
+                                  "(a checkpoint of another SAM2 size? pass its config)")
     unknown, missing = sorted(keys - set(spec)), sorted(set(spec) - keys)
-    if not any(k.startswith("image_encoder.trunk.") for k in keys):
-        raise CheckpointError(f"{source}: not a SAM2 checkpoint (no 'image_encoder.trunk.*' keys; "
-                              f"{len(keys)} keys such as {_preview(sorted(keys))})")
     if unknown:
         raise CheckpointError(f"{source}: unexpected key {unknown[0]} for this SAM2 config "
                               f"({len(unknown)} unexpected: {_preview(unknown)})")
     if missing:
         raise CheckpointError(f"{source}: missing key {missing[0]} ({len(missing)} missing: {_preview(missing)})")
     out: dict = {}
-    for name, (shape, kind, path) in spec.items():
+    for name, (_shape, kind, path) in spec.items():
         w = sd[name]
         if not isinstance(w, np.ndarray) or not (w.dtype.kind == "f" or w.dtype.name == "bfloat16"):
-            raise CheckpointError(f"{source}: {name} is not a float tensor ({type(w).__name__})")
-        if tuple(w.shape) != tuple(shape):
-            raise CheckpointError(f"{source}: {name} has shape {tuple(w.shape)}, the config needs {tuple(shape)} "
-                                  "(a checkpoint of another SAM2 size? pass its config)")
+            raise CheckpointError(f"{source}: {name} is not a float tensor ({type(w).__name__} "
+                                  f"{getattr(w, 'dtype', '')})")
         _set(out, path, to_flax(kind, np.asarray(w, np.float32)))
     return out
+
+
+def _require_sam2(keys: set[str], source: str) -> None:
+    if not any(k.startswith("image_encoder.trunk.") for k in keys):
+        raise CheckpointError(f"{source}: not a SAM2 checkpoint (no 'image_encoder.trunk.*' keys; "
+                              f"{len(keys)} keys{' such as ' + _preview(sorted(keys)) if keys else ''})")
 
 
 def variables_to_state_dict(variables: Any, spec: Spec) -> dict[str, np.ndarray]:
@@ -136,6 +143,7 @@ def _state_dict_of(obj: Any, source: str) -> dict:
     if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):
         raise CheckpointError(f"{source}: expected {{'model': state_dict}} or a state_dict, got "
                               f"{type(obj).__name__}")
+    _require_sam2(set(obj), source)
     return obj
 
 

@@ -50,7 +50,9 @@ class _Section:
         for k in _IGNORED & set(self.d):
             self.d.pop(k)
 
-    def sub(self, key: str) -> _Section:
+    def sub(self, key: str, required: bool = False) -> _Section:
+        if required and key not in self.d:
+            raise ValueError(f"{self.path}: missing section {self.where}.{key}")
         return _Section(self.d.pop(key, {}), f"{self.where}.{key}", self.path)
 
     def take(self, out: dict, names: tuple[str, ...]) -> dict:
@@ -86,7 +88,8 @@ def _make(cls: type, kw: dict, path: str):
             elif want is bool and not isinstance(v, bool):
                 raise ValueError
         except (TypeError, ValueError):
-            raise ValueError(f"{path}: {cls.__name__}.{k} = {v!r} is not a {getattr(want, '__name__', want)}") from None
+            tname = getattr(want, "__name__", want)
+            raise ValueError(f"{path}: {cls.__name__}.{k} = {v!r} is not of type {tname}") from None
         out[k] = v
     return cls(**out)
 
@@ -105,13 +108,13 @@ def _fields(cls: type) -> tuple[str, ...]:
 
 
 def _image_encoder(m: _Section, kw: dict) -> None:
-    ie = m.sub("image_encoder")
+    ie = m.sub("image_encoder", required=True)
     kw.update(ie.take({}, ("scalp",)))
-    trunk = ie.sub("trunk")
+    trunk = ie.sub("trunk", required=True)
     kw["trunk"] = _make(HieraConfig, trunk.take({}, _fields(HieraConfig)), m.path)
     trunk.expect("return_interm_layers", True)
     trunk.done()
-    neck = ie.sub("neck")
+    neck = ie.sub("neck", required=True)
     nkw = _position_encoding(neck)
     kw["neck"] = _make(NeckConfig, neck.take(nkw, _fields(NeckConfig)), m.path)
     neck.done()
@@ -126,7 +129,7 @@ def _rope(sec: _Section, key: str) -> RoPEAttentionConfig:
 
 
 def _memory_attention(m: _Section, kw: dict) -> None:
-    ma = m.sub("memory_attention")
+    ma = m.sub("memory_attention", required=True)
     akw = ma.take({}, ("d_model", "pos_enc_at_input", "num_layers"))
     layer = ma.sub("layer")
     d_layer = layer.d.pop("d_model", akw.get("d_model"))
@@ -142,7 +145,7 @@ def _memory_attention(m: _Section, kw: dict) -> None:
 
 
 def _memory_encoder(m: _Section, kw: dict) -> None:
-    me = m.sub("memory_encoder")
+    me = m.sub("memory_encoder", required=True)
     ekw = _position_encoding(me)
     me.take(ekw, ("out_dim", "in_dim"))
     md = me.sub("mask_downsampler")
