@@ -125,23 +125,33 @@ def _feedforward_reconstruction(pairs: PairsData, ref: int) -> Reconstruction:
                           pts3d=pts.astype(np.float32), meta={"pnp success": f"{int(np.sum(ok))}/{n}"})
 
 
-def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfig()) -> Reconstruction:
+def output_masks(res, parity: bool) -> np.ndarray:
+    """The masks the output folder gets: in parity mode the SAM2-only masks when SAM2 ran (the official
+    ``save_dynamic_masks`` writes ``sam2_dynamic_masks``), otherwise the alignment's dynamic masks."""
+    sam2 = getattr(res, "sam2_masks", None)
+    return sam2 if parity and sam2 is not None else res.dynamic_masks
+
+
+def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfig(),
+                           mask_refiner=None) -> Reconstruction:
+    """``mask_refiner``: see ``align.api.global_align`` (SAM2 refinement of the self masks; None: off)."""
     from monst3r_jax.align.api import global_align
 
     if pairs.n_frames == 2:
         return _pair_viewer_reconstruction(pairs)
     res = global_align(pairs, cfg.align, solver=cfg.solver, parity=cfg.parity, lm_iters=cfg.lm_iters,
-                       progress=cfg.progress)
+                       progress=cfg.progress, mask_refiner=mask_refiner)
     meta = {f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()}
     meta["final objective"] = f"{res.losses['total']:.6g}"
     return Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
-                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=res.dynamic_masks,
+                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, cfg.parity),
                           pts3d=res.pts3d, meta=meta)
 
 
 def reconstruct(frames_or_path, model, params, config: PipelineConfig = PipelineConfig(),
-                save_pairs=None) -> Reconstruction:
-    """Video file / image folder / (N,H,W,3) uint8 frames -> `Reconstruction` (see module docstring)."""
+                save_pairs=None, mask_refiner=None) -> Reconstruction:
+    """Video file / image folder / (N,H,W,3) uint8 frames -> `Reconstruction` (see module docstring).
+    ``mask_refiner``: SAM2 refinement of the dynamic masks (``monst3r_jax.sam2.refiner``; None: off)."""
     times: dict[str, float] = {}
     t = time.perf_counter()
     frames = _as_frames(frames_or_path, config)
@@ -162,7 +172,7 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
     if config.mode == "feedforward":
         rec = _feedforward_reconstruction(pairs, ref=n // 2)
     else:
-        rec = reconstruct_from_pairs(pairs, config)
+        rec = reconstruct_from_pairs(pairs, config, mask_refiner)
     times["geometry"] = time.perf_counter() - t
     rec.meta = {"frames": n, "pairs": len(edges), "mode": config.mode,
                 **{f"time {k} (s)": f"{v:.2f}" for k, v in times.items()}, **rec.meta,

@@ -47,6 +47,7 @@ class AlignResult:
     timings: dict  # seconds per stage
     history: dict  # solver history
     init_dynamic_masks: np.ndarray | None = None  # (N, H, W) bool masks used by the solve (before the global update)
+    sam2_masks: np.ndarray | None = None  # (N, H, W) bool SAM2-only masks when a mask_refiner ran (official output)
 
 
 def _release(cfg: AlignConfig) -> None:
@@ -136,7 +137,7 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
 def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: str | None = None,
                  parity: bool = False, dynamic_masks: np.ndarray | None = None, flow_backend=None,
                  lm_iters: int | None = None, progress: bool = True, clean: bool = True,
-                 update_masks: bool = True, resolve_masks: bool = True) -> AlignResult:
+                 update_masks: bool = True, resolve_masks: bool = True, mask_refiner=None) -> AlignResult:
     """Run the whole global alignment on saved or freshly computed pairwise predictions.
 
     Default mode only: when the self masks are computed here (no ``dynamic_masks`` given, none in the pairs
@@ -144,8 +145,15 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
     static mask (on by default: on the three 24-frame bench scenes it lowers both ATE and AbsRel, e.g.
     room_orbit 0.0339 -> 0.0329 and 0.0088 -> 0.0079, for ~8 s more; BENCHMARKS.md "Global alignment").
+
+    ``mask_refiner`` (e.g. ``monst3r_jax.sam2.refiner.SAM2MaskRefiner``): called as
+    ``mask_refiner(images (N, H, W, 3) uint8, masks (N, H, W) bool) -> (refined, sam2_only)`` on the self masks
+    when they are computed here (the official ``refine_motion_mask_w_sam2``, PIPELINE §5.6 step 5); the solve
+    uses ``refined`` and the result keeps ``sam2_only`` as ``sam2_masks``.
     """
     cfg = config or AlignConfig()
+    if cfg.window_wise and mask_refiner is not None:
+        raise ValueError("SAM2 mask refinement is not available in the window-wise mode")
     if cfg.window_wise:  # long videos: windows with frozen overlap frames (align/window.py)
         from monst3r_jax.align.window import global_align_windowed
 
@@ -158,6 +166,12 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     timings: dict[str, float] = {}
     pairs, dynamic_masks, self_masks = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend,
                                                              progress, timings)
+    sam2_masks = None
+    if mask_refiner is not None and self_masks:
+        t = time.perf_counter()
+        dynamic_masks, sam2_masks = mask_refiner(pairs.images, dynamic_masks)
+        timings["sam2"] = time.perf_counter() - t
+        _release(cfg)
     t = time.perf_counter()
     init = mst_init(pairs, cfg, parity=parity)
     params0 = init.params
@@ -220,7 +234,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver: st
     return AlignResult(c2w=c2w, focals=f, intrinsics=k, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d,
                        conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(decoded(params0)[0]),
                        losses=loss_report(total, terms),
-                       timings=timings, history=hist, init_dynamic_masks=init_masks)
+                       timings=timings, history=hist, init_dynamic_masks=init_masks, sam2_masks=sam2_masks)
 
 
 def _global_mask_update(params, pairs: PairsData, cfg: AlignConfig, init_masks):

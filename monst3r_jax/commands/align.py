@@ -29,6 +29,10 @@ def add_parser(sub):
                    help="continue a previous output folder: its last int(size*overlap) frames are the first frames "
                         "of --pairs and stay frozen (implies --window-wise)")
     p.add_argument("--tum-standard", action="store_true", help="pred_traj.txt quaternions scalar-last")
+    p.add_argument("--sam2-weights", default=None,
+                   help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
+                        "as the official demo does (off without it)")
+    p.add_argument("--sam2-config", default="sam2.1_hiera_l", help="SAM2 config: variant name or yaml path")
     p.add_argument("--overwrite", action="store_true")
     return p
 
@@ -38,10 +42,15 @@ def run(args) -> int:
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
     from monst3r_jax.outputs import Reconstruction, check_output_folder, write_output_folder
+    from monst3r_jax.pipeline import output_masks
+    from monst3r_jax.sam2.refiner import refiner_or_none
     from monst3r_jax.utils import peak_rss_mb
 
     t0 = time.perf_counter()
     check_output_folder(args.output, args.overwrite)
+    if args.sam2_weights is not None and (args.window_wise or args.prev_output is not None):
+        raise ValueError("--sam2-weights is not available with --window-wise / --prev-output")
+    refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     pairs = load_pairs(args.pairs)
     cfg = AlignConfig(niter=args.niter, schedule=args.schedule, lr=args.lr, flow_loss_weight=args.flow_loss_weight,
                       translation_weight=args.translation_weight,
@@ -54,11 +63,13 @@ def run(args) -> int:
         res = global_align_windowed(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
                                     prev_output=args.prev_output)
     else:
-        res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters)
+        res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
+                           mask_refiner=refiner)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
     rec = Reconstruction(images=images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
-                         conf=res.conf, init_conf=res.init_conf, dynamic_masks=res.dynamic_masks, pts3d=res.pts3d,
+                         conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, args.parity),
+                         pts3d=res.pts3d,
                          meta={"pairs": n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
                                "final objective": f"{res.losses['total']:.6g}"})
     write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)

@@ -21,6 +21,10 @@ def add_parser(sub):
     p.add_argument("--niter", type=int, default=300)
     p.add_argument("--save-pairs", default=None, help="also write the saved-pairs .npz (re-run `align` on it)")
     p.add_argument("--tum-standard", action="store_true")
+    p.add_argument("--sam2-weights", default=None,
+                   help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
+                        "as the official demo does (off without it)")
+    p.add_argument("--sam2-config", default="sam2.1_hiera_l", help="SAM2 config: variant name or yaml path")
     p.add_argument("--overwrite", action="store_true")
     return p
 
@@ -32,17 +36,20 @@ def run(args) -> int:
     from monst3r_jax.io.checkpoint import load_model
     from monst3r_jax.outputs import check_output_folder, write_output_folder
     from monst3r_jax.pipeline import PipelineConfig, reconstruct
+    from monst3r_jax.sam2.refiner import refiner_or_none
 
     out = pathlib.Path(args.output)
     check_output_folder(out, args.overwrite)
     t0 = time.perf_counter()
     model, params = load_model(args.weights)
+    refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     cfg = PipelineConfig(size=args.size, fps=args.fps, num_frames=args.num_frames, mode=args.mode,
                          scene_graph=args.scene_graph, batch_size=args.batch_size, solver=args.solver,
                          parity=args.parity, align=AlignConfig(niter=args.niter))
-    rec = reconstruct(args.input, model, params, cfg, save_pairs=args.save_pairs)
+    rec = reconstruct(args.input, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
     write_output_folder(out, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
     summary = ", ".join(f"{k}: {v}" for k, v in rec.meta.items())
     print(f"summary: {summary}; total {time.perf_counter() - t0:.1f}s")
     print(f"wrote {out}")
     return 0
+

@@ -1,0 +1,110 @@
+"""SAM2 refinement inside the alignment: the mask_refiner hook, the parity output masks, the CLI flags."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "align"))
+
+
+class _StubRefiner:
+    """Marks the right half of every frame as SAM2 output and records its inputs."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, images, masks):
+        self.calls.append((images, masks))
+        sam2 = np.zeros_like(masks)
+        sam2[..., masks.shape[-1] // 2:] = True
+        return masks | sam2, sam2
+
+
+@pytest.fixture(scope="module")
+def synth():
+    from lm_synth import problem
+
+    pairs, _, _ = problem()
+    return pairs
+
+
+def _with_self_masks(monkeypatch, pairs):
+    """prepare_flow_and_masks as if it computed self masks (the slow PairViewer stage is not under test)."""
+    from monst3r_jax.align import api
+
+    masks = np.zeros((pairs.n_frames, *pairs.hw), bool)
+    masks[:, :2, :3] = True
+    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda pairs, *a, **k: (pairs, masks, True))
+    return masks
+
+
+def test_refiner_runs_on_self_masks_and_parity_writes_sam2_only(monkeypatch, synth):
+    from monst3r_jax.align.api import global_align
+    from monst3r_jax.align.config import AlignConfig
+    from monst3r_jax.pipeline import output_masks
+
+    masks = _with_self_masks(monkeypatch, synth)
+    ref = _StubRefiner()
+    res = global_align(synth, AlignConfig(niter=2), parity=True, progress=False, clean=False, mask_refiner=ref)
+    (images, given), = ref.calls
+    assert images is synth.images and np.array_equal(given, masks)
+    sam2 = ref(images, masks)[1]
+    np.testing.assert_array_equal(res.sam2_masks, sam2)
+    np.testing.assert_array_equal(res.dynamic_masks, masks | sam2)  # the solve used the OR-ed masks
+    assert "sam2" in res.timings
+    np.testing.assert_array_equal(output_masks(res, parity=True), sam2)  # official dynamic_mask_*.png
+    np.testing.assert_array_equal(output_masks(res, parity=False), res.dynamic_masks)
+
+
+def test_no_refinement_without_self_masks_or_refiner(synth):  # after the test above: its programs are reused
+    from monst3r_jax.align.api import global_align
+    from monst3r_jax.align.config import AlignConfig
+
+    ref = _StubRefiner()  # the synthetic pairs carry their masks: not self masks, so SAM2 is not asked
+    res = global_align(synth, AlignConfig(niter=2), parity=True, progress=False, clean=False, mask_refiner=ref)
+    assert ref.calls == [] and res.sam2_masks is None
+    with pytest.raises(ValueError, match="window-wise"):
+        global_align(synth, AlignConfig(niter=2, window_wise=True), mask_refiner=ref)
+
+
+def test_cli_flags(tmp_path, capsys):
+    from monst3r_jax.cli import main
+
+    rc = main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(tmp_path / "o"), "--window-wise",
+               "--sam2-weights", str(tmp_path / "s.pt")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "--sam2-weights is not available with --window-wise" in err and err.count("\n") == 1
+    rc = main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(tmp_path / "o"),
+               "--sam2-weights", str(tmp_path / "s.pt")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "s.pt: no such file" in err
+
+
+def test_sam2_refiner_passes_frames_in_unit_range(monkeypatch):
+    """SAM2MaskRefiner hands refine_dynamic_masks float32 frames in [0, 1] (DUSt3R's rgb()) and returns
+    (refined, sam2_only); refine_dynamic_masks itself is tested against the fixture in the video tests."""
+    import monst3r_jax.sam2 as sam2_pkg
+    from monst3r_jax.sam2.refiner import SAM2MaskRefiner
+
+    seen = {}
+
+    def fake(model, variables, images, masks):
+        seen.update(model=model, images=images)
+        s = images[..., 0] > 0.5
+        return {"sam2_masks": s, "refined_masks": s | masks, "logits": images[..., 0] - 0.5}
+
+    monkeypatch.setitem(vars(sam2_pkg), "refine_dynamic_masks", fake)  # without importing the real one
+    images = np.random.default_rng(0).integers(0, 256, (3, 8, 12, 3), dtype=np.uint8)
+    masks = np.zeros((3, 8, 12), bool)
+    masks[:, 0] = True
+    refined, sam2 = SAM2MaskRefiner("m", "v")(images, masks)
+    assert seen["model"] == "m" and seen["images"].dtype == np.float32
+    np.testing.assert_array_equal(seen["images"], images / np.float32(255))
+    np.testing.assert_array_equal(sam2, images[..., 0] > 127.5)
+    np.testing.assert_array_equal(refined, sam2 | masks)
+    with pytest.raises(ValueError, match="masks"):
+        SAM2MaskRefiner("m", "v")(images, masks[:2])
