@@ -21,8 +21,8 @@ from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
 from monst3r_jax.sam2.config import SAM2Config, sam2_config
 from monst3r_jax.sam2.keys_encoder import Spec, encoder_spec, to_flax, to_torch
 
-__all__ = ["CONFIG_FILE", "CheckpointError", "full_spec", "load_sam2", "save_sam2", "state_dict_to_variables",
-           "variables_to_state_dict"]
+__all__ = ["CONFIG_FILE", "CheckpointError", "full_spec", "load_sam2", "sam2_model", "save_sam2",
+           "state_dict_to_variables", "variables_to_state_dict"]
 
 CONFIG_FILE = "sam2_config.json"
 VARIABLES_DIR = "variables"
@@ -131,7 +131,8 @@ def _check_against(variables: dict, abstract: dict, source: str) -> None:
         raise CheckpointError(f"{source}: variables do not fit the SAM2 model ({what})")
 
 
-def _model(cfg: SAM2Config):
+def sam2_model(cfg: SAM2Config):
+    """`SAM2(cfg)`, the linen module of the whole model (monst3r_jax.sam2.model)."""
     from monst3r_jax.sam2.model import SAM2
 
     return SAM2(cfg)
@@ -159,7 +160,7 @@ def load_sam2(checkpoint: str | os.PathLike, config: str | os.PathLike | SAM2Con
     p = Path(src)
     if p.is_dir():
         cfg, variables = _read_orbax(p, dtype)
-        return _model(cfg), variables
+        return sam2_model(cfg), variables
     try:
         cfg = sam2_config(config)
     except ValueError as e:
@@ -168,7 +169,7 @@ def load_sam2(checkpoint: str | os.PathLike, config: str | os.PathLike | SAM2Con
         cfg = cfg.replace(dtype=dtype)
     sd = _state_dict_of(load_torch_file(src), src)
     variables = state_dict_to_variables(sd, full_spec(cfg), src)
-    model = _model(cfg)
+    model = sam2_model(cfg)
     _check_against(variables, abstract_variables(model), src)
     return model, jax.tree.map(jnp.asarray, variables)
 
@@ -185,7 +186,7 @@ def _read_orbax(folder: Path, dtype: str | None) -> tuple[SAM2Config, dict]:
         raise CheckpointError(f"{cfg_file}: invalid SAM2 config ({str(e).splitlines()[0]})") from None
     if dtype is not None:
         cfg = cfg.replace(dtype=dtype)
-    abstract = abstract_variables(_model(cfg))
+    abstract = abstract_variables(sam2_model(cfg))
     ckptr = ocp.StandardCheckpointer()
     try:
         saved = ckptr.metadata(vdir)

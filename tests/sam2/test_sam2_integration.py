@@ -108,3 +108,38 @@ def test_sam2_refiner_passes_frames_in_unit_range(monkeypatch):
     np.testing.assert_array_equal(refined, sam2 | masks)
     with pytest.raises(ValueError, match="masks"):
         SAM2MaskRefiner("m", "v")(images, masks[:2])
+
+
+@pytest.mark.slow
+def test_reconstruct_with_sam2_weights_parity(tmp_path, shared):
+    """`reconstruct --sam2-weights` end to end (tiny DPT + tiny SAM2, 4 frames at 224, parity): the refinement
+    runs on the self masks and the folder's dynamic_mask_*.png are the SAM2-only masks."""
+    pytest.importorskip("monst3r_jax.sam2.refine")
+    import PIL.Image
+
+    from monst3r_jax.cli import main
+    from monst3r_jax.sam2 import refiner as refiner_mod
+
+    calls = []
+    real = refiner_mod.SAM2MaskRefiner.__call__
+
+    def spy(self, images, masks):
+        out = real(self, images, masks)
+        calls.append(out[1])
+        return out
+
+    video = shared("data", "lady-running.mp4")
+    weights = shared("fixtures", "model", "tiny_dpt", "checkpoint.pth")
+    sam2 = shared("fixtures", "sam2", "tiny", "checkpoint.pt")
+    out = tmp_path / "out"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(refiner_mod.SAM2MaskRefiner, "__call__", spy)
+    try:
+        assert main(["reconstruct", str(video), "--weights", str(weights), "--output", str(out), "--size", "224",
+                     "--num-frames", "4", "--niter", "5", "--parity", "--sam2-weights", str(sam2),
+                     "--sam2-config", "tiny"]) == 0
+    finally:
+        mp.undo()
+    (sam2_masks,) = calls
+    written = np.stack([np.asarray(PIL.Image.open(out / f"dynamic_mask_{i}.png")) > 0 for i in range(4)])
+    np.testing.assert_array_equal(written, sam2_masks)

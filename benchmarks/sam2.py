@@ -1,0 +1,130 @@
+#!/usr/bin/env python3
+"""SAM2.1 hiera-large on CPU with random weights: image encoder seconds per frame, whole refinement, peak RSS.
+
+* ``encoder``: ``ImageEncoder`` (Hiera-L trunk + FPN neck) on 1024² frames, one jitted call per frame as the
+  refinement makes them; prints compile time, seconds per frame (median of ``--frames``) and peak RSS.
+* ``refine``: ``monst3r_jax.sam2.refine_dynamic_masks`` (both passes, MonST3R's odd/even prompts) on a
+  synthetic ``--frames``-frame clip at ``--hw`` (the working resolution, 288x512 for 16:9 at 512) with a
+  moving-square prompt; prints total seconds (first call, compiles included), seconds per frame and peak RSS.
+* ``all``: each case above in its own process (so each peak RSS is its own): the encoder, then the refinement
+  of ``--clips`` (default 24 and 65 frames, the demo's lengths).
+
+Weights: normal(0, 0.02) for every parameter (speed does not depend on the values; the object score decides
+nothing about the work done, every step runs the same program).
+
+Usage: python benchmarks/sam2.py encoder [--frames 3] [--size 1024]
+       python benchmarks/sam2.py refine --frames 24 [--hw 288x512]
+       python benchmarks/sam2.py all [--clips 24,65]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def _random_like(abstract, seed: int = 0):
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda a: jnp.asarray((0.02 * rng.standard_normal(a.shape)).astype(a.dtype)), abstract)
+
+
+def _load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def encoder(frames: int, size: int, config: str) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    from monst3r_jax.sam2.config import sam2_config
+    from monst3r_jax.sam2.image_encoder import ImageEncoder
+    from monst3r_jax.utils import peak_rss_mb
+
+    cfg = sam2_config(config).replace(image_size=size)
+    model = ImageEncoder(cfg)
+    x = jax.ShapeDtypeStruct((1, size, size, 3), jnp.float32)
+    variables = _random_like(jax.eval_shape(model.init, jax.random.PRNGKey(0), x))
+    fn = jax.jit(model.apply)
+    rng = np.random.default_rng(1)
+    t = time.perf_counter()
+    compiled = fn.lower(variables, x).compile()
+    t_compile = time.perf_counter() - t
+    times = []
+    for _ in range(frames):
+        img = jnp.asarray(rng.standard_normal((1, size, size, 3)).astype(np.float32))
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(variables, img))
+        times.append(time.perf_counter() - t)
+    print(f"encoder {config} {size}x{size}: compile {t_compile:.1f} s; per frame {np.median(times):.2f} s "
+          f"(median of {frames}: {', '.join(f'{s:.2f}' for s in times)}); peak RSS {peak_rss_mb():.0f} MB; "
+          f"load {_load()}", flush=True)
+
+
+def _clip(n: int, h: int, w: int):
+    """A smooth background with a bright square moving right: frames (N, H, W, 3) in [0, 1], masks (N, H, W)."""
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    bg = 0.5 + 0.25 * np.sin(9 * xx)[..., None] * np.cos(7 * yy)[..., None] * np.array([1.0, 0.7, 0.4])
+    images = np.repeat(bg[None], n, 0).astype(np.float32)
+    masks = np.zeros((n, h, w), bool)
+    s = max(h, w) // 8
+    for i in range(n):
+        x0 = (i * w // (2 * n)) % (w - s)
+        images[i, h // 3:h // 3 + s, x0:x0 + s] = (0.9, 0.1, 0.1)
+        masks[i, h // 3:h // 3 + s, x0:x0 + s] = True
+    return images, masks
+
+
+def refine(frames: int, hw: tuple[int, int], config: str) -> None:
+    import jax
+
+    from monst3r_jax.sam2 import refine_dynamic_masks
+    from monst3r_jax.sam2.config import sam2_config
+    from monst3r_jax.sam2.load import abstract_variables, sam2_model
+    from monst3r_jax.utils import peak_rss_mb
+
+    model = sam2_model(sam2_config(config))
+    variables = _random_like(abstract_variables(model))
+    jax.block_until_ready(variables)
+    rss_weights = peak_rss_mb()
+    images, masks = _clip(frames, *hw)
+    t = time.perf_counter()
+    out = refine_dynamic_masks(model, variables, images, masks)
+    total = time.perf_counter() - t
+    print(f"refine {config} {frames} frames {hw[0]}x{hw[1]}: {total:.1f} s ({total / frames:.2f} s/frame, compiles "
+          f"included); sam2 pixels {int(out['sam2_masks'].sum())}; peak RSS {peak_rss_mb():.0f} MB "
+          f"(weights loaded: {rss_weights:.0f} MB); load {_load()}", flush=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("what", choices=("encoder", "refine", "all"))
+    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--size", type=int, default=1024, help="encoder input size")
+    ap.add_argument("--hw", default="288x512", help="clip frame size HxW for refine")
+    ap.add_argument("--clips", default="24,65", help="clip lengths for 'all'")
+    ap.add_argument("--config", default="sam2.1_hiera_l")
+    a = ap.parse_args(argv)
+    if a.what == "encoder":
+        encoder(a.frames, a.size, a.config)
+    elif a.what == "refine":
+        h, w = (int(v) for v in a.hw.lower().split("x"))
+        refine(a.frames, (h, w), a.config)
+    else:
+        me = [sys.executable, os.path.abspath(__file__)]
+        subprocess.run(me + ["encoder", "--frames", str(a.frames), "--size", str(a.size), "--config", a.config],
+                       check=True)
+        for n in a.clips.split(","):
+            subprocess.run(me + ["refine", "--frames", n, "--hw", a.hw, "--config", a.config], check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
