@@ -56,9 +56,11 @@ def _get(tree: Any, path: tuple[str, ...]) -> Any:
 
 
 def state_dict_to_variables(sd: dict[str, Any], spec: Spec, source: str = "state_dict",
-                            prefix: str = "") -> dict:
+                            prefix: str = "", consume: bool = False) -> dict:
     """torch names -> nested flax variables (float32 numpy). ``prefix`` restricts the check to keys starting
-    with it (e.g. 'image_encoder.' to convert the encoder alone); raises CheckpointError (one line)."""
+    with it (e.g. 'image_encoder.' to convert the encoder alone); raises CheckpointError (one line).
+    ``consume``: entries are removed from ``sd`` as they are converted and each leaf becomes a jax array at
+    once, so the checkpoint is not held twice (hiera-l: 0.9 GB)."""
     keys = {k for k in sd if k.startswith(prefix)}
     _require_sam2(keys, source)
     for name in (n for n in spec if n in keys):  # a wrong size first: it names the config to pass
@@ -73,12 +75,17 @@ def state_dict_to_variables(sd: dict[str, Any], spec: Spec, source: str = "state
     if missing:
         raise CheckpointError(f"{source}: missing key {missing[0]} ({len(missing)} missing: {_preview(missing)})")
     out: dict = {}
+    bad = [n for n in spec if not isinstance(sd[n], np.ndarray)
+           or not (sd[n].dtype.kind == "f" or sd[n].dtype.name == "bfloat16")]
+    if bad:
+        w = sd[bad[0]]
+        raise CheckpointError(f"{source}: {bad[0]} is not a float tensor ({type(w).__name__} "
+                              f"{getattr(w, 'dtype', '')})")
+    if consume:
+        import jax.numpy as jnp
     for name, (_shape, kind, path) in spec.items():
-        w = sd[name]
-        if not isinstance(w, np.ndarray) or not (w.dtype.kind == "f" or w.dtype.name == "bfloat16"):
-            raise CheckpointError(f"{source}: {name} is not a float tensor ({type(w).__name__} "
-                                  f"{getattr(w, 'dtype', '')})")
-        _set(out, path, to_flax(kind, np.asarray(w, np.float32)))
+        w = to_flax(kind, np.asarray(sd.pop(name) if consume else sd[name], np.float32))
+        _set(out, path, jnp.asarray(w) if consume else w)
     return out
 
 
@@ -153,9 +160,6 @@ def load_sam2(checkpoint: str | os.PathLike, config: str | os.PathLike | SAM2Con
     """``(SAM2(cfg), variables)`` from a released ``.pt`` (``config``: a variant name, a yaml path or a
     ``SAM2Config``) or from an orbax folder written by ``save_sam2`` (its own config; ``config`` ignored).
     ``dtype`` overrides the compute dtype (parameters stay float32)."""
-    import jax
-    import jax.numpy as jnp
-
     src = os.fspath(checkpoint)
     p = Path(src)
     if p.is_dir():
@@ -168,10 +172,10 @@ def load_sam2(checkpoint: str | os.PathLike, config: str | os.PathLike | SAM2Con
     if dtype is not None:
         cfg = cfg.replace(dtype=dtype)
     sd = _state_dict_of(load_torch_file(src), src)
-    variables = state_dict_to_variables(sd, full_spec(cfg), src)
+    variables = state_dict_to_variables(sd, full_spec(cfg), src, consume=True)
     model = sam2_model(cfg)
     _check_against(variables, abstract_variables(model), src)
-    return model, jax.tree.map(jnp.asarray, variables)
+    return model, variables
 
 
 def _read_orbax(folder: Path, dtype: str | None) -> tuple[SAM2Config, dict]:
