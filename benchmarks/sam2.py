@@ -55,15 +55,18 @@ def encoder(frames: int, size: int, config: str) -> None:
     fn = jax.jit(model.apply)
     rng = np.random.default_rng(1)
     t = time.perf_counter()
-    compiled = fn.lower(variables, x).compile()
+    lowered = fn.lower(variables, x)
+    compiled = lowered.compile()
     t_compile = time.perf_counter() - t
+    flops = (lowered.cost_analysis() or {}).get("flops", float("nan"))
     times = []
     for _ in range(frames):
         img = jnp.asarray(rng.standard_normal((1, size, size, 3)).astype(np.float32))
         t = time.perf_counter()
         jax.block_until_ready(compiled(variables, img))
         times.append(time.perf_counter() - t)
-    print(f"encoder {config} {size}x{size}: compile {t_compile:.1f} s; per frame {np.median(times):.2f} s "
+    print(f"encoder {config} {size}x{size}: {flops / 1e12:.2f} TFLOP a frame; compile {t_compile:.1f} s; "
+          f"per frame {np.median(times):.2f} s ({flops / 1e9 / np.median(times):.0f} GFLOP/s) "
           f"(median of {frames}: {', '.join(f'{s:.2f}' for s in times)}); peak RSS {peak_rss_mb():.0f} MB; "
           f"load {_load()}", flush=True)
 
