@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parents[1] / "align"))
 
 
 class _StubRefiner:
@@ -24,51 +21,56 @@ class _StubRefiner:
         return masks | sam2, sam2
 
 
-@pytest.fixture(scope="module")
-def synth():
-    from lm_synth import problem
-
-    pairs, _, _ = problem()
-    return pairs
+class _Stop(Exception):
+    pass
 
 
-def _with_self_masks(monkeypatch, pairs):
-    """prepare_flow_and_masks as if it computed self masks (the slow PairViewer stage is not under test)."""
+def _staged(monkeypatch, self_masks: bool):
+    """global_align up to the solve: self masks as if computed (the PairViewer stage is not under test), a stub
+    init, and make_align_data capturing the masks the solve would use, then stopping."""
     from monst3r_jax.align import api
 
-    masks = np.zeros((pairs.n_frames, *pairs.hw), bool)
+    pairs = SimpleNamespace(images=np.zeros((3, 4, 6, 3), np.uint8))
+    masks = np.zeros((3, 4, 6), bool)
     masks[:, :2, :3] = True
-    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda pairs, *a, **k: (pairs, masks, True))
-    return masks
+    seen = {}
+    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, masks, self_masks))
+    monkeypatch.setattr(api, "mst_init", lambda *a, **k: SimpleNamespace(params=None))
+
+    def capture(p, cfg, dynamic_masks):
+        seen["masks"] = dynamic_masks
+        raise _Stop
+
+    monkeypatch.setattr(api, "make_align_data", capture)
+    return api, pairs, masks, seen
 
 
-def test_refiner_runs_on_self_masks_and_parity_writes_sam2_only(monkeypatch, synth):
+@pytest.mark.parametrize("self_masks", [True, False])
+def test_refiner_runs_on_self_masks_only(monkeypatch, self_masks):
+    api, pairs, masks, seen = _staged(monkeypatch, self_masks)
+    ref = _StubRefiner()
+    with pytest.raises(_Stop):
+        api.global_align(pairs, parity=True, progress=False, mask_refiner=ref)
+    if self_masks:
+        (images, given), = ref.calls
+        assert images is pairs.images and np.array_equal(given, masks)
+        np.testing.assert_array_equal(seen["masks"], ref(images, masks)[0])  # the solve uses masks OR sam2
+    else:  # given / stored masks are trusted as they are: SAM2 is not asked
+        assert ref.calls == [] and seen["masks"] is masks
+
+
+def test_parity_output_masks_and_window_wise():
     from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.pipeline import output_masks
 
-    masks = _with_self_masks(monkeypatch, synth)
-    ref = _StubRefiner()
-    res = global_align(synth, AlignConfig(niter=2), parity=True, progress=False, clean=False, mask_refiner=ref)
-    (images, given), = ref.calls
-    assert images is synth.images and np.array_equal(given, masks)
-    sam2 = ref(images, masks)[1]
-    np.testing.assert_array_equal(res.sam2_masks, sam2)
-    np.testing.assert_array_equal(res.dynamic_masks, masks | sam2)  # the solve used the OR-ed masks
-    assert "sam2" in res.timings
-    np.testing.assert_array_equal(output_masks(res, parity=True), sam2)  # official dynamic_mask_*.png
-    np.testing.assert_array_equal(output_masks(res, parity=False), res.dynamic_masks)
-
-
-def test_no_refinement_without_self_masks_or_refiner(synth):  # after the test above: its programs are reused
-    from monst3r_jax.align.api import global_align
-    from monst3r_jax.align.config import AlignConfig
-
-    ref = _StubRefiner()  # the synthetic pairs carry their masks: not self masks, so SAM2 is not asked
-    res = global_align(synth, AlignConfig(niter=2), parity=True, progress=False, clean=False, mask_refiner=ref)
-    assert ref.calls == [] and res.sam2_masks is None
+    dyn, sam2 = np.zeros((2, 3, 4), bool), np.ones((2, 3, 4), bool)
+    res = SimpleNamespace(dynamic_masks=dyn, sam2_masks=sam2)
+    assert output_masks(res, parity=True) is sam2  # the official dynamic_mask_*.png
+    assert output_masks(res, parity=False) is dyn
+    assert output_masks(SimpleNamespace(dynamic_masks=dyn, sam2_masks=None), parity=True) is dyn
     with pytest.raises(ValueError, match="window-wise"):
-        global_align(synth, AlignConfig(niter=2, window_wise=True), mask_refiner=ref)
+        global_align(SimpleNamespace(), AlignConfig(window_wise=True), mask_refiner=_StubRefiner())
 
 
 def test_cli_flags(tmp_path, capsys):
