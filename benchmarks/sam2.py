@@ -6,7 +6,8 @@
 * ``refine``: ``monst3r_jax.sam2.refine_dynamic_masks`` (both passes, MonST3R's odd/even prompts) on a
   synthetic ``--frames``-frame clip at ``--hw`` (the working resolution, 288x512 for 16:9 at 512) with a
   moving-square prompt; prints total seconds (first call, compiles included), seconds per frame and peak RSS.
-* ``all``: each case above in its own process (so each peak RSS is its own): the encoder, then the refinement
+* ``load --pt FILE``: ``load_sam2`` of a released-layout checkpoint: seconds and peak RSS.
+* ``all``: each case above (but load) in its own process (so each peak RSS is its own): the encoder, then the refinement
   of ``--clips`` (default 24 and 65 frames, the demo's lengths).
 
 Weights: normal(0, 0.02) for every parameter (speed does not depend on the values; the object score decides
@@ -14,6 +15,7 @@ nothing about the work done, every step runs the same program).
 
 Usage: python benchmarks/sam2.py encoder [--frames 3] [--size 1024]
        python benchmarks/sam2.py refine --frames 24 [--hw 288x512]
+       python benchmarks/sam2.py load --pt sam2.1_hiera_large.pt
        python benchmarks/sam2.py all [--clips 24,65]
 """
 
@@ -106,9 +108,23 @@ def refine(frames: int, hw: tuple[int, int], config: str) -> None:
           f"(weights loaded: {rss_weights:.0f} MB); load {_load()}", flush=True)
 
 
+def load(pt: str, config: str) -> None:
+    import jax
+
+    from monst3r_jax.sam2.load import load_sam2
+    from monst3r_jax.utils import peak_rss_mb
+
+    t = time.perf_counter()
+    _, variables = load_sam2(pt, config)
+    jax.block_until_ready(variables)
+    print(f"load_sam2 {pt} ({config}): {time.perf_counter() - t:.1f} s; peak RSS {peak_rss_mb():.0f} MB; "
+          f"load {_load()}", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("encoder", "refine", "all"))
+    ap.add_argument("what", choices=("encoder", "refine", "load", "all"))
+    ap.add_argument("--pt", default=None, help="checkpoint for 'load'")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--size", type=int, default=1024, help="encoder input size")
     ap.add_argument("--hw", default="288x512", help="clip frame size HxW for refine")
@@ -117,6 +133,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.what == "encoder":
         encoder(a.frames, a.size, a.config)
+    elif a.what == "load":
+        if a.pt is None:
+            ap.error("load needs --pt")
+        load(a.pt, a.config)
     elif a.what == "refine":
         h, w = (int(v) for v in a.hw.lower().split("x"))
         refine(a.frames, (h, w), a.config)
