@@ -8,7 +8,6 @@ them by > 1e-2.
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
 
 TOL = 1e-5
