@@ -13,12 +13,7 @@ import math
 import flax.linen as nn
 
 from monst3r_jax.sam2.layers import conv, dense, gelu, layer_norm
-
-
-def _sine_pe(h: int, w: int, dim: int, temperature: float):
-    from monst3r_jax.sam2.neck import sine_position_encoding
-
-    return sine_position_encoding(h, w, dim, temperature)
+from monst3r_jax.sam2.neck import sine_position_encoding
 
 
 class MaskDownSampler(nn.Module):
@@ -84,5 +79,5 @@ class MemoryEncoder(nn.Module):
             x = CXBlock(self.in_dim, self.fuser_kernel_size, self.fuser_padding, self.fuser_layer_scale,
                         name=f"fuser_layers_{i}")(x)
         x = conv(self.out_dim, 1, "out_proj")(x)
-        pos = _sine_pe(x.shape[1], x.shape[2], self.num_pos_feats, self.temperature)
+        pos = sine_position_encoding(x.shape[1], x.shape[2], self.num_pos_feats, self.temperature)
         return x, pos

@@ -37,7 +37,7 @@ def tiny():
 
 @pytest.fixture(scope="module")
 def passes(tiny):
-    from monst3r_jax.sam2.refine import two_pass_outputs
+    from monst3r_jax.sam2.predictor import two_pass_outputs
 
     model, variables, io = tiny
     return two_pass_outputs(model, variables, io["imgs_hwc"], io["prompt_masks"])
