@@ -124,3 +124,26 @@ def test_video_spec_matches_hiera_large_keys():
     ref = {e["key"]: tuple(e["shape"]) for e in js["keys"] if not e["key"].startswith("image_encoder.")}
     spec = video_spec(sam2_config("sam2.1_hiera_l"))
     assert {k: v[0] for k, v in spec.items()} == ref
+
+
+def test_empty_prompt_is_an_absent_object(tiny):
+    """An all-False prompt: logits -10 everywhere, score -10, pointer = no_obj_ptr, and the memory carries
+    no_obj_embed_spatial (SAM2Base._use_mask_as_output / _encode_new_memory)."""
+    import jax.numpy as jnp
+
+    from monst3r_jax.sam2.predictor import frame_features, prompt_frame
+
+    model, variables, io = tiny
+    feats = frame_features(model, variables, io["imgs_hwc"][0])
+    empty = prompt_frame(model, variables, feats, np.zeros(io["prompt_masks"].shape[1:], bool))
+    full = prompt_frame(model, variables, feats, np.ones(io["prompt_masks"].shape[1:], bool))
+    np.testing.assert_allclose(empty["low"], -10.0, atol=1e-5)
+    np.testing.assert_allclose(empty["video"], -10.0, atol=1e-5)
+    assert float(empty["score"][0]) == -10.0 and float(full["score"][0]) == 10.0
+    np.testing.assert_array_equal(empty["ptr"], np.asarray(variables["params"]["no_obj_ptr"])[0])
+    # the same mask with the score forced positive differs from it by exactly no_obj_embed_spatial
+    mem_obj, _ = model.apply(variables, feats["pix_feat"], jnp.asarray(empty["low"])[None], jnp.ones((1, 1)), True,
+                             method="encode_memory")
+    diff = np.asarray(empty["mem"]) - np.asarray(mem_obj).reshape(empty["mem"].shape)
+    np.testing.assert_allclose(diff, np.broadcast_to(variables["params"]["no_obj_embed_spatial"], diff.shape),
+                               atol=1e-6)
