@@ -25,7 +25,7 @@ from monst3r_jax.sam2.memory_encoder import MemoryEncoder
 from monst3r_jax.sam2.prompt_encoder import PromptEncoder
 from monst3r_jax.sam2.resize import resize_bilinear
 
-__all__ = ["NO_OBJ_SCORE", "SAM2", "init_args", "sine_1d"]
+__all__ = ["NO_OBJ_SCORE", "SAM2", "check_supported", "init_args", "sine_1d"]
 
 NO_OBJ_SCORE = -1024.0
 _MASK_SCALE, _MASK_BIAS = 20.0, -10.0  # mask-as-output logits (SAM2Base._use_mask_as_output)
@@ -41,12 +41,34 @@ def sine_1d(pos, dim: int, temperature: float = 1e4):
     return jnp.concatenate([jnp.sin(e), jnp.cos(e)], axis=-1)
 
 
+# SAM2Base options this port implements only at the SAM2.1 / MonST3R values
+_SUPPORTED = {"use_mask_input_as_output_without_sam": True, "no_obj_embed_spatial": True,
+              "use_high_res_features_in_sam": True, "iou_prediction_use_sigmoid": True, "use_obj_ptrs_in_encoder": True,
+              "add_tpos_enc_to_obj_ptrs": True, "proj_tpos_enc_in_obj_ptrs": True,
+              "use_signed_tpos_enc_to_obj_ptrs": True, "only_obj_ptrs_in_the_past_for_eval": True,
+              "pred_obj_scores": True, "pred_obj_scores_mlp": True, "fixed_no_obj_ptr": True,
+              "use_multimask_token_for_obj_ptr": True, "use_mlp_for_obj_ptr_proj": True, "soft_no_obj_ptr": False,
+              "max_cond_frames_in_attn": -1, "memory_temporal_stride_for_eval": 1,
+              "non_overlap_masks_for_mem_enc": False, "non_overlap_masks": False,
+              "binarize_mask_from_pts_for_mem_enc": True, "multimask_min_pt_num": 0, "multimask_max_pt_num": 1}
+
+
+def check_supported(cfg: SAM2Config) -> None:
+    """Raise ValueError (one line) for a SAM2Base option this port does not implement."""
+    for name, want in _SUPPORTED.items():
+        if getattr(cfg, name) != want:
+            raise ValueError(f"SAM2Config.{name}={getattr(cfg, name)!r} is not supported (only {want!r})")
+    if cfg.hidden_dim % cfg.mem_dim:
+        raise ValueError(f"SAM2Config: hidden_dim {cfg.hidden_dim} is not a multiple of mem_dim {cfg.mem_dim}")
+
+
 class SAM2(nn.Module):
     cfg: SAM2Config
 
     def setup(self):
         from monst3r_jax.sam2.image_encoder import ImageEncoder
 
+        check_supported(self.cfg)
         cfg, c, cm = self.cfg, self.cfg.hidden_dim, self.cfg.mem_dim
         normal = nn.initializers.normal(0.02)
         self.image_encoder = ImageEncoder(cfg)

@@ -147,3 +147,14 @@ def test_empty_prompt_is_an_absent_object(tiny):
     diff = np.asarray(empty["mem"]) - np.asarray(mem_obj).reshape(empty["mem"].shape)
     np.testing.assert_allclose(diff, np.broadcast_to(variables["params"]["no_obj_embed_spatial"], diff.shape),
                                atol=1e-6)
+
+
+def test_unsupported_options_are_refused():
+    from monst3r_jax.sam2.config import sam2_config
+    from monst3r_jax.sam2.model import check_supported
+
+    cfg = sam2_config("tiny")
+    check_supported(cfg)
+    check_supported(sam2_config("sam2.1_hiera_l"))
+    with pytest.raises(ValueError, match="max_cond_frames_in_attn=2 is not supported"):
+        check_supported(cfg.replace(max_cond_frames_in_attn=2))
