@@ -79,6 +79,9 @@ def test_refine_dynamic_masks(tiny, passes):
     np.testing.assert_array_equal(r["sam2_masks"][sure], io["sam2_dynamic_masks"][sure])
     np.testing.assert_array_equal(r["refined_masks"][sure], io["refined_dynamic_masks"][sure])
     np.testing.assert_array_equal(r["refined_masks"], io["prompt_masks"] | r["sam2_masks"])
+    from monst3r_jax.sam2.predictor import prompt_frame, track_step
+
+    assert track_step._cache_size() == 1 and prompt_frame._cache_size() == 1  # one compile serves both passes
 
 
 def test_frame_plan_odd_even():
