@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.sam2.config import SAM2Config
+from monst3r_jax.sam2.image_encoder import ImageEncoder
 from monst3r_jax.sam2.layers import MLP, conv, dense
 from monst3r_jax.sam2.mask_decoder import MaskDecoder, select_best
 from monst3r_jax.sam2.memory_attention import MemoryAttention
@@ -66,8 +67,6 @@ class SAM2(nn.Module):
     cfg: SAM2Config
 
     def setup(self):
-        from monst3r_jax.sam2.image_encoder import ImageEncoder
-
         check_supported(self.cfg)
         cfg, c, cm = self.cfg, self.cfg.hidden_dim, self.cfg.mem_dim
         normal = nn.initializers.normal(0.02)
