@@ -76,3 +76,21 @@ def test_memory_encoder_first_call(tiny):
                              method=lambda m, a, b: m.memory_encoder(a, b))
     _close(feats, _nhwc(io["memenc_first_features"]))
     _close(pos, _nhwc(io["memenc_first_pos"])[0])
+
+
+def test_chunked_attention_equals_one_block(monkeypatch):
+    """Long memory banks are attended in query chunks: same numbers as one block, masked keys ignored."""
+    import jax
+    import jax.numpy as jnp
+
+    from monst3r_jax.sam2 import layers
+
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    q = jax.random.normal(k1, (1, 2, 12, 8))
+    k = jax.random.normal(k2, (1, 2, 10, 8))
+    v = jax.random.normal(k3, (1, 2, 10, 8))
+    mask = jnp.arange(10) < 7
+    whole = layers.attend(q, k, v, mask)
+    np.testing.assert_allclose(whole, layers.attend(q, k[:, :, :7], v[:, :, :7]), rtol=1e-6, atol=1e-6)
+    monkeypatch.setattr(layers, "_MAX_SCORES", 2 * 10 * 4)  # 3 chunks of 4 queries (2 heads, 10 keys)
+    np.testing.assert_allclose(layers.attend(q, k, v, mask), whole, rtol=1e-6, atol=1e-6)
