@@ -19,6 +19,7 @@ HIGHEST = jax.lax.Precision.HIGHEST
 # attention score blocks above this many elements are computed in query chunks (bounded memory on long
 # clips: hiera-l cross-attention of 4096 queries against ~33 memory frames is 5.5e8 scores)
 _MAX_SCORES = 1 << 25
+_RAW_VALUES = True
 
 
 def gelu(x):
@@ -115,7 +116,7 @@ def attend(q, k, v, key_mask=None):
         chunk -= 1
     qs = q.reshape(b, h, lq // chunk, chunk, d).transpose(2, 0, 1, 3, 4)
     out = jax.lax.map(block, qs)
-    return out.transpose(1, 2, 0, 3, 4).reshape(b, h, lq, d)
+    return out.transpose(1, 2, 0, 3, 4).reshape(b, h, lq, v.shape[-1])
 
 
 class Attention(nn.Module):
@@ -138,13 +139,17 @@ class Attention(nn.Module):
         inner = self.embedding_dim // self.downsample_rate
         q = dense(inner, "q_proj")(q)
         k = dense(inner, "k_proj")(k)
-        v = dense(inner, "v_proj")(v)
+        v_proj = dense(inner, "v_proj")
+        # one head over narrow values (memory attention: 64-d memories, 256-d heads): the softmax weights sum
+        # to 1, so weighting the raw values and projecting after is the same affine map at 1/4 of the cost
+        raw_values = _RAW_VALUES and self.num_heads == 1 and v.shape[-1] < inner
 
         def heads(x):
             b, n, c = x.shape
             return x.reshape(b, n, self.num_heads, c // self.num_heads).transpose(0, 2, 1, 3)
 
-        q, k, v = heads(q), heads(k), heads(v)
+        q, k = heads(q), heads(k)
+        v = v[:, None] if raw_values else heads(v_proj(v))
         if self.rope_theta is not None:
             h, w = rope_hw
             if h * w != q.shape[2]:
@@ -159,6 +164,8 @@ class Attention(nn.Module):
                 k = jnp.concatenate([apply_rope(k[:, :, :n_rope], jnp.tile(ang, (reps, 1))), k[:, :, n_rope:]],
                                     axis=2)
         out = attend(q, k, v, key_mask)
+        if raw_values:
+            out = v_proj(out)
         b, nh, n, d = out.shape
         out = out.transpose(0, 2, 1, 3).reshape(b, n, nh * d)
         return dense(self.embedding_dim, "out_proj")(out)

@@ -88,7 +88,7 @@ def test_chunked_attention_equals_one_block(monkeypatch):
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
     q = jax.random.normal(k1, (1, 2, 12, 8))
     k = jax.random.normal(k2, (1, 2, 10, 8))
-    v = jax.random.normal(k3, (1, 2, 10, 8))
+    v = jax.random.normal(k3, (1, 2, 10, 5))  # values narrower than the heads, as the raw-value path has
     mask = jnp.arange(10) < 7
     whole = layers.attend(q, k, v, mask)
     np.testing.assert_allclose(whole, layers.attend(q, k[:, :, :7], v[:, :, :7]), rtol=1e-6, atol=1e-6)
