@@ -1,0 +1,87 @@
+"""All-pairs correlation pyramid and its windowed lookup (RAFT / SEA-RAFT, README §2.5).
+
+Shapes (B pairs, 1/8 grid h x w, P = h*w source pixels, C feature channels)::
+
+    fmap1, fmap2          (B, h, w, C)
+    pyramid[k]            (B, P, h_k, w_k)    h_k = floor(h / 2^k): one target map per source pixel
+    coords                (B, h, w, 2)        (x, y) on the level-0 grid
+    lookup(...)           (B, h, w, L*(2r+1)^2), channel = level*(2r+1)^2 + a*(2r+1) + b, sampling
+                          (x/2^k + d_a, y/2^k + d_b): x-offset slow, y-offset fast (the official order)
+
+The pyramid is built once per pair; each lookup contracts a level with two separable "hat" (bilinear)
+weight matrices, which is exactly ``grid_sample(align_corners=True, padding_mode='zeros')`` at pixel
+units: a tap outside the map has no weight row, so it contributes 0. Nothing of the size of the volume is
+materialised per iteration (the largest temporary is (B, P, 2r+1, w_k)).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["avg_pool2", "correlation", "corr_pyramid_pooled", "corr_pyramid_halved", "lookup", "lookup_level"]
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+def avg_pool2(x: jax.Array, axes: tuple[int, int]) -> jax.Array:
+    """2x2 mean, stride 2, floor (odd last row/column dropped) over the two given (adjacent) axes."""
+    a0, a1 = axes
+    n0, n1 = x.shape[a0] // 2 * 2, x.shape[a1] // 2 * 2
+    x = jax.lax.slice_in_dim(jax.lax.slice_in_dim(x, 0, n0, axis=a0), 0, n1, axis=a1)
+    shape = x.shape[:a0] + (n0 // 2, 2, n1 // 2, 2) + x.shape[a1 + 1:]
+    x = x.reshape(shape)
+    return 0.5 * (0.5 * (x.take(0, a0 + 1).take(0, a0 + 2) + x.take(0, a0 + 1).take(1, a0 + 2))
+                  + 0.5 * (x.take(1, a0 + 1).take(0, a0 + 2) + x.take(1, a0 + 1).take(1, a0 + 2)))
+
+
+def correlation(fmap1: jax.Array, fmap2: jax.Array) -> jax.Array:
+    """(B, h, w, C) x (B, h2, w2, C) -> (B, h*w, h2, w2): dot products / sqrt(C), float32."""
+    B, h, w, C = fmap1.shape
+    f1 = fmap1.astype(jnp.float32).reshape(B, h * w, C)
+    f2 = fmap2.astype(jnp.float32)
+    corr = jnp.einsum("bpc,byxc->bpyx", f1, f2, precision=_HI)
+    return corr / jnp.sqrt(jnp.float32(C))
+
+
+def corr_pyramid_pooled(fmap1: jax.Array, fmap2: jax.Array, levels: int) -> list[jax.Array]:
+    """RAFT v1: level k+1 = 2x2 average pooling of level k over the target axes."""
+    pyr = [correlation(fmap1, fmap2)]
+    for _ in range(levels - 1):
+        pyr.append(avg_pool2(pyr[-1], (2, 3)))
+    return pyr
+
+
+def corr_pyramid_halved(fmap1: jax.Array, fmap2: jax.Array, levels: int) -> list[jax.Array]:
+    """SEA-RAFT: level k = correlation of fmap1 with fmap2 halved k times (bilinear x0.5 without antialias,
+    which is a 2x2 floor average)."""
+    pyr = []
+    f2 = fmap2.astype(jnp.float32)
+    for _ in range(levels):
+        pyr.append(correlation(fmap1, f2))
+        f2 = avg_pool2(f2, (1, 2))
+    return pyr
+
+
+def _hat(centres: jax.Array, n: int) -> jax.Array:
+    """(..., K) sample positions -> (..., K, n) bilinear weights on pixels 0..n-1 (zero outside)."""
+    grid = jnp.arange(n, dtype=jnp.float32)
+    return jnp.maximum(0.0, 1.0 - jnp.abs(grid - centres[..., None]))
+
+
+def lookup_level(corr: jax.Array, coords: jax.Array, radius: int) -> jax.Array:
+    """corr (B, P, H2, W2), coords (B, P, 2) in this level's pixels -> (B, P, (2r+1)^2), x-offset slow."""
+    d = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    wx = _hat(coords[..., 0:1] + d, corr.shape[3])  # (B, P, K, W2), K indexes the x offset a
+    wy = _hat(coords[..., 1:2] + d, corr.shape[2])  # (B, P, K, H2), K indexes the y offset b
+    rows = jnp.einsum("npky,npyx->npkx", wy, corr, precision=_HI)  # (B, P, b, W2)
+    out = jnp.einsum("npax,npbx->npab", wx, rows, precision=_HI)  # (B, P, a, b)
+    return out.reshape(out.shape[0], out.shape[1], -1)
+
+
+def lookup(pyramid: list[jax.Array], coords: jax.Array, radius: int) -> jax.Array:
+    """Windowed lookup of every level at ``coords`` (B, h, w, 2) -> (B, h, w, L*(2r+1)^2) float32."""
+    B, h, w, _ = coords.shape
+    c = coords.astype(jnp.float32).reshape(B, h * w, 2)
+    outs = [lookup_level(corr, c / (2 ** k), radius) for k, corr in enumerate(pyramid)]
+    return jnp.concatenate(outs, axis=-1).reshape(B, h, w, -1)
