@@ -4,7 +4,7 @@
 * :class:`DISFlow` - default: OpenCV DIS (medium preset) on grey frames, as the bench's official run.
 * :func:`occlusion_valid_mask` - the official OccMask validity (computed but unused by the official losses).
 * Learned networks (Flax): :class:`SEARAFT` (MonST3R's ``RAFT2``, spring-M) and :class:`RAFTv1` (basic /
-  small), configs :class:`SeaRaftConfig` / :class:`RaftV1Config` / :func:`flow_config`, checkpoints
+  small), configs :class:`SeaRaftConfig` / :class:`RaftV1Config` / :func:`flow_variant`, checkpoints
   :func:`load_flow_model` / :func:`save_flow_model`::
 
       model, variables = load_flow_model("Tartan-C-T-TSKH-spring540x960-M.pth")
@@ -27,7 +27,7 @@ _EXPORTS = {
     "occlusion_valid_mask": "monst3r_jax.flow.occlusion",
     "SeaRaftConfig": "monst3r_jax.flow.flow_config",
     "RaftV1Config": "monst3r_jax.flow.flow_config",
-    "flow_config": "monst3r_jax.flow.flow_config",
+    "flow_variant": "monst3r_jax.flow.flow_config",
     "SEARAFT": "monst3r_jax.flow.sea_raft",
     "RAFTv1": "monst3r_jax.flow.raft_v1",
     "load_flow_model": "monst3r_jax.flow.flow_load",

@@ -5,7 +5,7 @@
   fixture-sized net.
 * :class:`RaftV1Config` - RAFT v1: ``"raft_v1"`` (basic: raft-things / raft-sintel), ``"raft_v1_small"``.
 
-``flow_config(name, **overrides)`` builds a variant; ``config_from_dict`` reads ``to_dict()`` back.
+``flow_variant(name, **overrides)`` builds a variant; ``config_from_dict`` reads ``to_dict()`` back.
 ``iters`` is the default number of refinement iterations of ``model.apply`` (20: what MonST3R passes).
 """
 
@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-__all__ = ["SeaRaftConfig", "RaftV1Config", "FlowConfig", "FLOW_VARIANTS", "flow_config", "config_from_dict"]
+__all__ = ["SeaRaftConfig", "RaftV1Config", "FlowConfig", "FLOW_VARIANTS", "flow_variant", "config_from_dict"]
 
 _DTYPES = ("float32", "bfloat16")
 MIN_SIDE = 128  # padded input side below which the 4th pyramid level has a side of 1 (README §2.2)
@@ -114,7 +114,7 @@ FLOW_VARIANTS: dict[str, FlowConfig] = {
 }
 
 
-def flow_config(name: str, **overrides: Any) -> FlowConfig:
+def flow_variant(name: str, **overrides: Any) -> FlowConfig:
     """A named variant (``sea_raft_m``, ``sea_raft_tiny``, ``raft_v1``, ``raft_v1_small``) with overrides."""
     if name not in FLOW_VARIANTS:
         raise ValueError(f"unknown flow variant {name!r}; known: {', '.join(FLOW_VARIANTS)}")

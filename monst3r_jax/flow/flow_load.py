@@ -68,12 +68,28 @@ def abstract_variables(model) -> dict:
 
 
 def init_flow_model(config: FlowConfig, seed: int = 0) -> tuple[Any, dict]:
-    """``(model, variables)`` with the random init (running stats 0 / 1): for tests and benchmarks."""
+    """``(model, variables)`` with random weights (nothing is traced or compiled): conv/linear kernels
+    N(0, 2/fan_in), biases 0, norm scales 1, running stats (0, 1), layer scale 1e-6. For tests/benchmarks."""
     import jax
 
     model = build_flow_model(config)
-    variables = jax.jit(lambda k: model.init(k, *_init_args(), iters=1))(jax.random.PRNGKey(seed))
-    return model, {k: v for k, v in variables.items()}
+    rng = np.random.default_rng(seed)
+    variables: dict = {}
+    for (coll, *path), leaf in _flatten(abstract_variables(model)).items():
+        shape, name = tuple(leaf.shape), path[-1]
+        if name == "kernel":
+            w = rng.standard_normal(shape) * np.sqrt(2.0 / max(1, int(np.prod(shape[:-1]))))
+        elif name in ("scale", "var"):
+            w = np.ones(shape)
+        elif name == "gamma":
+            w = np.full(shape, 1e-6)
+        else:
+            w = np.zeros(shape)
+        node = variables.setdefault(coll, {})
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[name] = w.astype(np.float32)
+    return model, jax.device_put(variables)
 
 
 # ----------------------------------------------------------------------------------------------- names
