@@ -1,6 +1,9 @@
 """`monst3r-jax convert SOURCE OUT`: an official checkpoint -> an orbax folder ``load_model`` restores.
 
 SOURCE is a ``.pth`` file, a Hugging Face ``save_pretrained`` folder or a Hub repo id (``org/name[@rev]``).
+Optical-flow checkpoints (SEA-RAFT, e.g. ``Tartan-C-T-TSKH-spring540x960-M.pth``, or RAFT v1, e.g.
+``raft-sintel.pth``; also their safetensors / HF folders) are recognised by their key names and written as a
+flow orbax folder that ``load_flow_model`` and ``--flow-weights`` read.
 By default the network is the one the official demo builds (``PatchEmbedDust3R``, ``landscape_only=False``);
 ``--eval-mode`` keeps the checkpoint's constructor string as saved (ManyAR patch embedding, landscape-only
 heads: the official evaluation/training network).
@@ -32,6 +35,10 @@ def run(args) -> int:
     out = Path(args.out)
     # fail before the (slow) conversion when the destination is taken
     refuse_non_empty(out, args.overwrite, "checkpoint folder", "pass --overwrite", CheckpointError)
+    from monst3r_jax.flow.flow_load import is_flow_checkpoint
+
+    if is_flow_checkpoint(args.source):
+        return _run_flow(args, out)
     model, params = load_model(args.source, inference=not args.eval_mode)
     dest = save_model(out, model, params, overwrite=args.overwrite)
     n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
@@ -39,4 +46,19 @@ def run(args) -> int:
     print(f"converted {args.source} -> {dest}: {n:,} parameters, head {c.head_type}, "
           f"encoder {c.enc_embed_dim}x{c.enc_depth}, decoder {c.dec_embed_dim}x{c.dec_depth}, "
           f"patch_embed {c.patch_embed}, landscape_only={c.landscape_only}")
+    return 0
+
+
+def _run_flow(args, out) -> int:
+    import jax
+    import numpy as np
+
+    from monst3r_jax.flow.flow_load import load_flow_model, save_flow_model
+
+    model, variables = load_flow_model(args.source)
+    dest = save_flow_model(out, model, variables, overwrite=args.overwrite)
+    n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
+    c = model.config
+    print(f"converted {args.source} -> {dest}: flow network {c.arch}, {n:,} parameters, "
+          + ", ".join(f"{k}={v}" for k, v in c.to_dict().items() if k not in ("arch", "dtype", "iters")))
     return 0

@@ -16,6 +16,7 @@ from tensor shapes; an official args ``config.json`` (inside an HF folder, besid
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -29,7 +30,8 @@ from monst3r_jax.flow.flow_config import FlowConfig, RaftV1Config, SeaRaftConfig
 from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
 
 __all__ = ["CheckpointError", "build_flow_model", "init_flow_model", "load_flow_model", "save_flow_model",
-           "infer_flow_config", "read_flow_state_dict", "torch_state_dict", "variables_from_state_dict"]
+           "infer_flow_config", "is_flow_checkpoint", "read_flow_state_dict", "torch_state_dict",
+           "variables_from_state_dict"]
 
 CONFIG_FILE = "flow_config.json"
 VARIABLES_DIR = "variables"
@@ -61,9 +63,15 @@ def _init_args():
 
 
 def abstract_variables(model) -> dict:
-    """Shapes of ``model.init`` (ShapeDtypeStructs), nothing computed."""
+    """Shapes of ``model.init`` (ShapeDtypeStructs), nothing computed; cached per config (tracing takes seconds)."""
+    return _abstract_variables(model.config)
+
+
+@functools.lru_cache(maxsize=16)
+def _abstract_variables(config: FlowConfig) -> dict:
     import jax
 
+    model = build_flow_model(config)
     return jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), *_init_args(), iters=1))
 
 
@@ -396,3 +404,32 @@ def save_flow_model(path: str | os.PathLike, model: Any, variables: dict, overwr
             raise
     ckptr.close()
     return dest
+
+
+_FLOW_MARKERS = (b"update_block.refine.", b"update_block.gru.")
+
+
+def is_flow_checkpoint(source: str | os.PathLike) -> bool:
+    """Cheap sniff (no tensor is read): an orbax folder of :func:`save_flow_model`, or a ``.pth`` / safetensors /
+    HF folder whose key names are those of SEA-RAFT or RAFT v1."""
+    import zipfile
+
+    p = Path(os.fspath(source))
+    if p.is_dir():
+        if (p / CONFIG_FILE).is_file():
+            return True
+        p = p / "model.safetensors"
+    if not p.is_file():
+        return False
+    try:
+        if zipfile.is_zipfile(p):
+            with zipfile.ZipFile(p) as zf:
+                pkl = [n for n in zf.namelist() if n.endswith("data.pkl")]
+                head = zf.read(pkl[0]) if pkl else b""
+        else:
+            with open(p, "rb") as f:  # safetensors: 8-byte header length, then the JSON header with the names
+                n = int.from_bytes(f.read(8), "little")
+                head = f.read(min(n, 1 << 26))
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return False
+    return any(m in head for m in _FLOW_MARKERS)

@@ -45,11 +45,11 @@ def run(model, variables, image1, image2, iters: int, intermediates: bool):
     return jax.tree.map(np.asarray, fn(variables, image1, image2))
 
 
-def check(name: str, ours: np.ndarray, ref: np.ndarray) -> float:
-    """Assert the README tolerance; returns max|d| / max|ref|."""
+def check(name: str, ours: np.ndarray, ref: np.ndarray, single_pass: bool | None = None) -> float:
+    """Assert the README tolerance (single-pass or final, by name unless given); returns max|d| / max|ref|."""
     got = to_ref_layout(name, ours, ref)
     assert got.shape == ref.shape, (name, got.shape, ref.shape)
-    tol = TOL_SINGLE if name in SINGLE_PASS else TOL_FINAL
+    tol = TOL_SINGLE if (name in SINGLE_PASS if single_pass is None else single_pass) else TOL_FINAL
     scale = float(np.abs(ref).max())
     d = float(np.abs(got - ref).max())
     assert d <= tol * max(scale, 1e-6), f"{name}: max|d| {d:.3g} > {tol:g} * max|ref| {scale:.3g}"

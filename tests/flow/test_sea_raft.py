@@ -55,7 +55,8 @@ def test_bfloat16_compute(fixture):
     from monst3r_jax.flow import load_flow_model
 
     io, _ = fixture
-    model, variables = load_flow_model(shared_path("fixtures", "flow", "sea_raft_tiny", "checkpoint.pth"), dtype="bfloat16")
+    ck = shared_path("fixtures", "flow", "sea_raft_tiny", "checkpoint.pth")
+    model, variables = load_flow_model(ck, dtype="bfloat16")
     assert model.config.dtype == "bfloat16"
     assert all(x.dtype == np.float32 for x in jax.tree.leaves(variables))
     case = "b1_128x128_it1"
