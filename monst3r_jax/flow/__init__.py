@@ -32,8 +32,8 @@ _EXPORTS = {
     "RAFTv1": "monst3r_jax.flow.raft_v1",
     "load_flow_model": "monst3r_jax.flow.flow_load",
     "save_flow_model": "monst3r_jax.flow.flow_load",
-    "init_flow_model": "monst3r_jax.flow.flow_load",
-    "build_flow_model": "monst3r_jax.flow.flow_load",
+    "init_flow_model": "monst3r_jax.flow.flow_params",
+    "build_flow_model": "monst3r_jax.flow.flow_params",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -12,7 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-__all__ = ["conv", "norm_layer", "ResidualBlock", "BottleneckBlock", "instance_norm", "compute_dtype"]
+__all__ = ["conv", "DepthwiseConv", "norm_layer", "ResidualBlock", "BottleneckBlock", "instance_norm", "compute_dtype"]
 
 
 def compute_dtype(name: str) -> Any:
@@ -29,6 +29,31 @@ def conv(features: int, k: int | tuple[int, int], stride: int = 1, pad: int | tu
     return nn.Conv(features, (kh, kw), strides=(stride, stride), padding=((ph, ph), (pw, pw)),
                    feature_group_count=groups, precision=jax.lax.Precision.HIGHEST, dtype=dtype,
                    param_dtype=jnp.float32, name=name)
+
+
+class DepthwiseConv(nn.Module):
+    """Depthwise k x k conv (torch ``groups=C``, padding k//2), params as ``nn.Conv``'s: kernel (k, k, 1, C), bias.
+
+    Written as k*k shifted multiply-adds: XLA:CPU's grouped convolution is ~14x slower at MonST3R's sizes
+    (7x7 on 36x64x384: 220 ms vs 16 ms, load ~18); on GPU it fuses into one elementwise kernel."""
+
+    k: int = 7
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        C, k, p = x.shape[-1], self.k, self.k // 2
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, C), jnp.float32).astype(self.dtype)
+        bias = self.param("bias", nn.initializers.zeros, (C,), jnp.float32).astype(self.dtype)
+        x = x.astype(self.dtype)
+        H, W = x.shape[1:3]
+        xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+        out = xp[:, :H, :W] * kernel[0, 0, 0]
+        for i in range(k):
+            for j in range(k):
+                if i or j:
+                    out = out + xp[:, i:i + H, j:j + W] * kernel[i, j, 0]
+        return out + bias
 
 
 def instance_norm(x: jax.Array, eps: float = 1e-5) -> jax.Array:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from monst3r_jax.flow.corr import corr_pyramid_halved, lookup
 from monst3r_jax.flow.flow_config import SeaRaftConfig
-from monst3r_jax.flow.layers import ResidualBlock, compute_dtype, conv
+from monst3r_jax.flow.layers import DepthwiseConv, ResidualBlock, compute_dtype, conv
 from monst3r_jax.flow.upsample import check_pair, convex_upsample, pad_sintel, sintel_pad, unpad
 
 __all__ = ["SEARAFT", "ResNetFPN", "coords_grid"]
@@ -79,7 +79,7 @@ class ConvNextBlock(nn.Module):
     def __call__(self, x):
         D, dt = x.shape[-1], self.dtype
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (D,), jnp.float32)
-        y = conv(D, 7, groups=D, name="dwconv", dtype=dt)(x)
+        y = DepthwiseConv(7, dt, name="dwconv")(x)
         y = LayerNorm(1e-6, dt, name="norm")(y)
         y = nn.Dense(4 * self.output_dim, precision=_HI, dtype=dt, name="pwconv1")(y)
         y = jax.nn.gelu(y, approximate=False)
@@ -144,24 +144,25 @@ class SEARAFT(nn.Module):
     def upsample_mask(self, net):
         return 0.25 * self.upsample_weight_2(nn.relu(self.upsample_weight_0(net))).astype(jnp.float32)
 
+    def encode(self, x1, x2):
+        """Normalised padded images (B, H, W, 3) -> cnet output, net, context (B, h, w, .) and fmap1, fmap2."""
+        B = x1.shape[0]
+        cnet_out = self.cnet(jnp.concatenate([x1, x2], -1))
+        net, context = jnp.split(self.init_conv(cnet_out), 2, axis=-1)
+        fmaps = self.fnet(jnp.concatenate([x1, x2], 0))  # BatchNorm in eval mode: one batch is exact
+        return {"cnet_out": cnet_out, "net_init": net, "context": context, "fmap1": fmaps[:B], "fmap2": fmaps[B:]}
+
     def __call__(self, image1, image2, iters: int | None = None, return_intermediates: bool = False):
         c = self.config
         iters = c.iters if iters is None else iters
-        check_pair(image1, image2, iters, 0)
-        B, H, W, _ = image1.shape
+        B, H, W = check_pair(image1, image2, iters, 0)
         pad = sintel_pad(H, W)
         x1 = pad_sintel(2.0 * (jnp.asarray(image1, jnp.float32) / 255.0) - 1.0, pad)
         x2 = pad_sintel(2.0 * (jnp.asarray(image2, jnp.float32) / 255.0) - 1.0, pad)
-        cnet_out = self.cnet(jnp.concatenate([x1, x2], -1))
-        net, context = jnp.split(self.init_conv(cnet_out), 2, axis=-1)
-        net_init = net
-        upd = self.flow_head(net)
-        flow8, info8 = upd[..., :2], upd[..., 2:]
-        h, w = flow8.shape[1:3]
-        fmaps = self.fnet(jnp.concatenate([x1, x2], 0))
-        fmap1, fmap2 = fmaps[:B], fmaps[B:]
-        pyramid = corr_pyramid_halved(fmap1, fmap2, c.corr_levels)
-        grid = coords_grid(h, w)
+        enc = self.encode(x1, x2)
+        upd0 = self.flow_head(enc["net_init"])
+        pyramid = corr_pyramid_halved(enc["fmap1"], enc["fmap2"], c.corr_levels)
+        grid = coords_grid(*upd0.shape[1:3])
 
         def body(mdl, carry, pyr, ctx):
             net, flow8, _ = carry
@@ -172,29 +173,27 @@ class SEARAFT(nn.Module):
             flow8 = flow8 + upd[..., :2]
             ys = None
             if return_intermediates:
-                mask = mdl.upsample_mask(net)
                 ys = {"flow8": flow8, "info8": upd[..., 2:], "net": net, "coords": coords, "corr": corr,
-                      "flow_up": unpad(convex_upsample(flow8, mask), pad)}
+                      "flow_up": unpad(convex_upsample(flow8, mdl.upsample_mask(net)), pad)}
             return (net, flow8, upd[..., 2:]), ys
 
         scan = nn.scan(body, variable_broadcast=["params", "batch_stats"], split_rngs={"params": False},
                        in_axes=(nn.broadcast, nn.broadcast), length=iters)
-        (net, flow8, info8_last), ys = scan(self, (net, flow8, info8), pyramid, context)
+        (net, flow8, info8), ys = scan(self, (enc["net_init"], upd0[..., :2], upd0[..., 2:]), pyramid,
+                                       enc["context"])
+        # only the last prediction is returned, so the upsampling weights are computed once, after the loop
         mask = self.upsample_mask(net)
         flow_up = convex_upsample(flow8, mask)
         flow = unpad(flow_up, pad)
         if not return_intermediates:
             return flow
-        info_up = unpad(convex_upsample(info8_last, mask, scale=1.0), pad)
-        mask0 = self.upsample_mask(net_init)
-        out = {"flow_final": flow, "pad_image1": x1, "pad_image2": x2, "cnet_out": cnet_out,
-               "net_init": net_init, "context": context, "fmap1": fmap1, "fmap2": fmap2, "net_last": net,
-               "up_mask_last": mask, "flow_up_padded_last": flow_up, "info_final": info_up,
-               "flow8_all": jnp.concatenate([upd[None, ..., :2], ys["flow8"]], 0) if iters else upd[None, ..., :2],
-               "info8_all": jnp.concatenate([upd[None, ..., 2:], ys["info8"]], 0) if iters else upd[None, ..., 2:],
-               "flow_up_all": jnp.concatenate([unpad(convex_upsample(upd[..., :2], mask0), pad)[None]]
-                                              + ([ys["flow_up"]] if iters else []), 0)}
-        out.update({f"corr_pyr_{k}": p for k, p in enumerate(pyramid)})
+        out = {**enc, "flow_final": flow, "pad_image1": x1, "pad_image2": x2, "net_last": net, "up_mask_last": mask,
+               "flow_up_padded_last": flow_up, "info_final": unpad(convex_upsample(info8, mask, scale=1.0), pad),
+               **{f"corr_pyr_{k}": p for k, p in enumerate(pyramid)}}
+        step0 = {"flow8": upd0[..., :2], "info8": upd0[..., 2:],
+                 "flow_up": unpad(convex_upsample(upd0[..., :2], self.upsample_mask(enc["net_init"])), pad)}
+        for k, name in (("flow8", "flow8_all"), ("info8", "info8_all"), ("flow_up", "flow_up_all")):
+            out[name] = jnp.concatenate([step0[k][None]] + ([ys[k]] if iters else []), 0)
         if iters:
             out.update({"coords2_it1": ys["coords"][0], "corr_lookup_it1": ys["corr"][0], "net_it1": ys["net"][0],
                         "corr_lookup_last": ys["corr"][-1]})

@@ -48,3 +48,21 @@ def test_case(raft, fixture, case):
     H, W = g("image1").shape[2:]
     np.testing.assert_array_equal(out["flow_final"], out["flow_up"][:, t:t + H, l:l + W])
     assert out["flow_final"].shape == (g("image1").shape[0], H, W, 2)
+
+
+def test_small_variant_any_size_bilinear_upsampling():
+    """RAFT v1 small (no fixture: MonST3R never builds it): random weights, an odd size, 2 iterations."""
+    import jax.numpy as jnp
+
+    from monst3r_jax.flow import flow_variant, init_flow_model
+    from monst3r_jax.flow.upsample import bilinear_upsample8, sintel_pad, unpad
+
+    model, variables = init_flow_model(flow_variant("raft_v1_small"), seed=0)
+    rng = np.random.default_rng(0)
+    im1 = rng.uniform(0, 255, (1, 130, 141, 3)).astype(np.float32)
+    out = run(model, variables, im1, np.roll(im1, (2, -3), axis=(1, 2)), 2, True)
+    assert out["flow_final"].shape == (1, 130, 141, 2) and np.isfinite(out["flow_final"]).all()
+    assert out["flow_up"].shape == (1, 136, 144, 2) and "up_mask_last" not in out
+    np.testing.assert_allclose(out["flow_up"], np.asarray(bilinear_upsample8(jnp.asarray(out["flow_low"]))),
+                               rtol=0, atol=1e-5 * max(1.0, np.abs(out["flow_up"]).max()))
+    np.testing.assert_array_equal(out["flow_final"], np.asarray(unpad(out["flow_up"], sintel_pad(130, 141))))
