@@ -51,7 +51,7 @@ def test_case(sea, fixture, case):
 
 def test_bfloat16_compute(fixture):
     """bf16 compute: params stay float32, output float32 and close to the fixture (bf16 has 8 bits of mantissa:
-    measured max|d| ~1e-2 of max|flow| after 1 iteration; bound 5e-2)."""
+    measured max|d| = 2.1e-2 (1 iteration) and 1.8e-2 (4 iterations) of max|flow|; bound 5e-2)."""
     from monst3r_jax.flow import load_flow_model
 
     io, _ = fixture
