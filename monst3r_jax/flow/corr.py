@@ -19,9 +19,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["avg_pool2", "correlation", "corr_pyramid_pooled", "corr_pyramid_halved", "lookup", "lookup_level"]
+__all__ = ["coords_grid", "avg_pool2", "correlation", "corr_pyramid_pooled", "corr_pyramid_halved", "lookup",
+           "lookup_level"]
 
 _HI = jax.lax.Precision.HIGHEST
+
+
+def coords_grid(h: int, w: int) -> jax.Array:
+    """(h, w, 2) pixel-centre coordinates, [..., 0] = x (column), [..., 1] = y (row)."""
+    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    return jnp.stack([xs, ys], axis=-1)
 
 
 def avg_pool2(x: jax.Array, axes: tuple[int, int]) -> jax.Array:

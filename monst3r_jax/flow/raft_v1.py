@@ -15,10 +15,9 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from monst3r_jax.flow.corr import corr_pyramid_pooled, lookup
+from monst3r_jax.flow.corr import coords_grid, corr_pyramid_pooled, lookup
 from monst3r_jax.flow.flow_config import RaftV1Config
 from monst3r_jax.flow.layers import BottleneckBlock, ResidualBlock, compute_dtype, conv, norm_layer
-from monst3r_jax.flow.sea_raft import coords_grid
 from monst3r_jax.flow.upsample import bilinear_upsample8, check_pair, convex_upsample, pad_sintel, sintel_pad, unpad
 
 __all__ = ["RAFTv1", "BasicEncoder", "SmallEncoder"]
@@ -152,6 +151,7 @@ class RAFTv1(nn.Module):
         c = self.config
         iters = c.iters if iters is None else iters
         check_pair(image1, image2, iters, 1)
+        iters = int(iters)
         B, H, W, _ = image1.shape
         pad = sintel_pad(H, W)
         p1 = pad_sintel(jnp.asarray(image1, jnp.float32), pad)

@@ -14,20 +14,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from monst3r_jax.flow.corr import corr_pyramid_halved, lookup
+from monst3r_jax.flow.corr import coords_grid, corr_pyramid_halved, lookup
 from monst3r_jax.flow.flow_config import SeaRaftConfig
 from monst3r_jax.flow.layers import DepthwiseConv, ResidualBlock, compute_dtype, conv
 from monst3r_jax.flow.upsample import check_pair, convex_upsample, pad_sintel, sintel_pad, unpad
 
-__all__ = ["SEARAFT", "ResNetFPN", "coords_grid"]
+__all__ = ["SEARAFT", "ResNetFPN"]
 
 _HI = jax.lax.Precision.HIGHEST
-
-
-def coords_grid(h: int, w: int) -> jax.Array:
-    """(h, w, 2) pixel-centre coordinates, [..., 0] = x (column), [..., 1] = y (row)."""
-    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
-    return jnp.stack([xs, ys], axis=-1)
 
 
 class ResNetFPN(nn.Module):
@@ -156,6 +150,7 @@ class SEARAFT(nn.Module):
         c = self.config
         iters = c.iters if iters is None else iters
         B, H, W = check_pair(image1, image2, iters, 0)
+        iters = int(iters)
         pad = sintel_pad(H, W)
         x1 = pad_sintel(2.0 * (jnp.asarray(image1, jnp.float32) / 255.0) - 1.0, pad)
         x2 = pad_sintel(2.0 * (jnp.asarray(image2, jnp.float32) / 255.0) - 1.0, pad)

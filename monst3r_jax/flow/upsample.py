@@ -6,6 +6,8 @@ official channel order ``k*64 + i*8 + j`` (k = 3x3 neighbour row-major, (i, j) =
 
 from __future__ import annotations
 
+import numbers
+
 import jax
 import jax.numpy as jnp
 
@@ -70,7 +72,7 @@ def check_pair(image1, image2, iters: int, min_iters: int = 0) -> tuple[int, int
         raise ValueError(f"flow net: image1 must be (B, H, W, 3) RGB in [0, 255], got shape {s1}")
     if s1 != s2:
         raise ValueError(f"flow net: image1 and image2 must have the same shape, got {s1} and {s2}")
-    if not isinstance(iters, int) or isinstance(iters, bool) or iters < min_iters:
+    if not isinstance(iters, numbers.Integral) or isinstance(iters, bool) or iters < min_iters:
         raise ValueError(f"flow net: iters must be an int >= {min_iters}, got {iters!r}")
     B, H, W, _ = s1
     l, r, t, b = sintel_pad(H, W)

@@ -8,7 +8,6 @@ import pytest
 from flow_cases import check, load_variant, nhwc
 
 from monst3r_jax.flow import corr as C
-from monst3r_jax.flow.sea_raft import coords_grid
 from monst3r_jax.flow.upsample import bilinear_upsample8, convex_upsample, pad_sintel, sintel_pad, unpad
 
 
@@ -47,7 +46,7 @@ def test_lookup_window_order_on_a_delta_map():
     h, w, r = 6, 6, 2
     corr = np.zeros((1, h * w, h, w), np.float32)
     corr[0, :, 3, 1] = 1.0
-    coords = coords_grid(h, w)[None]
+    coords = C.coords_grid(h, w)[None]
     out = np.asarray(C.lookup([jnp.asarray(corr)], coords, r)).reshape(h, w, 2 * r + 1, 2 * r + 1)
     y, x = 2, 2
     a, b = 1 - x + r, 3 - y + r
@@ -102,7 +101,7 @@ def test_lookup_at_stored_coords(variant, case, radius):
     build = C.corr_pyramid_halved if variant == "sea_raft_tiny" else C.corr_pyramid_pooled
     pyr = build(jnp.asarray(nhwc(f("fmap1"))), jnp.asarray(nhwc(f("fmap2"))), 4)
     h, w = f("fmap1").shape[2:]
-    grid = coords_grid(h, w)[None]
+    grid = C.coords_grid(h, w)[None]
     coords = jnp.asarray(nhwc(f("coords2_it1"))) if variant == "sea_raft_tiny" else grid
     check("corr_lookup_it1", C.lookup(pyr, coords, radius), f("corr_lookup_it1"))
     if f"{case}__corr_lookup_last" in io:  # one lookup at the last iteration's coords: single-pass bound too
