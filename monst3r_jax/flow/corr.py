@@ -8,10 +8,10 @@ Shapes (B pairs, 1/8 grid h x w, P = h*w source pixels, C feature channels)::
     lookup(...)           (B, h, w, L*(2r+1)^2), channel = level*(2r+1)^2 + a*(2r+1) + b, sampling
                           (x/2^k + d_a, y/2^k + d_b): x-offset slow, y-offset fast (the official order)
 
-The pyramid is built once per pair; each lookup contracts a level with two separable "hat" (bilinear)
-weight matrices, which is exactly ``grid_sample(align_corners=True, padding_mode='zeros')`` at pixel
-units: a tap outside the map has no weight row, so it contributes 0. Nothing of the size of the volume is
-materialised per iteration (the largest temporary is (B, P, 2r+1, w_k)).
+The pyramid is built once per pair; each lookup gathers the 2r+2 target rows a window touches and blends
+them with the window's shared fractional weights, which is exactly ``grid_sample(align_corners=True,
+padding_mode='zeros')`` at pixel units (a tap outside the map contributes 0). Nothing of the size of the
+volume is materialised per iteration (the largest temporary is (B, P, 2r+1, w_k)).
 """
 
 from __future__ import annotations
@@ -70,20 +70,38 @@ def corr_pyramid_halved(fmap1: jax.Array, fmap2: jax.Array, levels: int) -> list
     return pyr
 
 
-def _hat(centres: jax.Array, n: int) -> jax.Array:
-    """(..., K) sample positions -> (..., K, n) bilinear weights on pixels 0..n-1 (zero outside)."""
-    grid = jnp.arange(n, dtype=jnp.float32)
-    return jnp.maximum(0.0, 1.0 - jnp.abs(grid - centres[..., None]))
+def _taps(pos: jax.Array, n: int, radius: int):
+    """Window positions pos + d (d = -r..r) -> int index of the lower tap (B, P, K), its weight, and the
+    validity of the lower / upper taps. The centre is clipped far outside the map first, where every tap is
+    invalid anyway, so the integer cast cannot overflow."""
+    pos = jnp.clip(pos, -radius - 2.0, n + radius + 1.0)
+    p0 = jnp.floor(pos)
+    frac = pos - p0
+    i0 = p0.astype(jnp.int32)[..., None] + jnp.arange(-radius, radius + 1, dtype=jnp.int32)  # (B, P, K)
+    return i0, frac[..., None], (i0 >= 0) & (i0 < n), (i0 + 1 >= 0) & (i0 + 1 < n)
 
 
 def lookup_level(corr: jax.Array, coords: jax.Array, radius: int) -> jax.Array:
-    """corr (B, P, H2, W2), coords (B, P, 2) in this level's pixels -> (B, P, (2r+1)^2), x-offset slow."""
-    d = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
-    wx = _hat(coords[..., 0:1] + d, corr.shape[3])  # (B, P, K, W2), K indexes the x offset a
-    wy = _hat(coords[..., 1:2] + d, corr.shape[2])  # (B, P, K, H2), K indexes the y offset b
-    rows = jnp.einsum("npky,npyx->npkx", wy, corr, precision=_HI)  # (B, P, b, W2)
-    out = jnp.einsum("npax,npbx->npab", wx, rows, precision=_HI)  # (B, P, a, b)
-    return out.reshape(out.shape[0], out.shape[1], -1)
+    """corr (B, P, H2, W2), coords (B, P, 2) in this level's pixels -> (B, P, (2r+1)^2), x-offset slow.
+
+    Bilinear with zero padding: rows y0+d and y0+d+1 are gathered (whole target rows), blended with the
+    shared fractional weight, then the same along x; a tap outside the map contributes 0."""
+    H2, W2 = corr.shape[2:]
+    yi, fy, yv0, yv1 = _taps(coords[..., 1], H2, radius)
+    xi, fx, xv0, xv1 = _taps(coords[..., 0], W2, radius)
+
+    def rows(idx, valid):  # (B, P, K) -> (B, P, K, W2)
+        g = jnp.take_along_axis(corr, jnp.clip(idx, 0, H2 - 1)[..., None], axis=2)
+        return jnp.where(valid[..., None], g, 0.0)
+
+    r = (1.0 - fy[..., None]) * rows(yi, yv0) + fy[..., None] * rows(yi + 1, yv1)  # (B, P, Kb, W2)
+
+    def cols(idx, valid):  # (B, P, Ka) -> (B, P, Kb, Ka)
+        g = jnp.take_along_axis(r, jnp.clip(idx, 0, W2 - 1)[:, :, None, :], axis=3)
+        return jnp.where(valid[:, :, None, :], g, 0.0)
+
+    out = (1.0 - fx[:, :, None]) * cols(xi, xv0) + fx[:, :, None] * cols(xi + 1, xv1)  # (B, P, b, a)
+    return jnp.swapaxes(out, 2, 3).reshape(out.shape[0], out.shape[1], -1)
 
 
 def lookup(pyramid: list[jax.Array], coords: jax.Array, radius: int) -> jax.Array:

@@ -58,9 +58,13 @@ class LayerNorm(nn.Module):
         scale = self.param("scale", nn.initializers.ones, (d,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (d,), jnp.float32)
         xf = x.astype(jnp.float32)
-        mean = jnp.mean(xf, -1, keepdims=True)
-        var = jnp.mean(jnp.square(xf - mean), -1, keepdims=True)
-        return ((xf - mean) * jax.lax.rsqrt(var + self.eps) * scale + bias).astype(self.dtype)
+        # channel means as products with a 1/d column: XLA:CPU fuses the depthwise conv before it into a plain
+        # reduction and runs that ~10x slower (ConvNeXt block at 4x36x64x384: 830 ms vs ~110 ms, load ~19)
+        avg = jnp.full((d, 1), 1.0 / d, jnp.float32)
+        mean = jnp.dot(xf, avg, precision=_HI)
+        xc = xf - mean
+        var = jnp.dot(xc * xc, avg, precision=_HI)
+        return (xc * jax.lax.rsqrt(var + self.eps) * scale + bias).astype(self.dtype)
 
 
 class ConvNextBlock(nn.Module):
