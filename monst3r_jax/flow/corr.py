@@ -1,4 +1,4 @@
-"""All-pairs correlation pyramid and its windowed lookup (RAFT / SEA-RAFT, README §2.5).
+"""All-pairs correlation pyramid and its windowed lookup (RAFT / SEA-RAFT; ../shared/fixtures/flow/README.md §2.5).
 
 Shapes (B pairs, 1/8 grid h x w, P = h*w source pixels, C feature channels)::
 

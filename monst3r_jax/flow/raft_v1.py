@@ -1,4 +1,4 @@
-"""RAFT v1 (basic and small) in Flax linen, inference only (README §2.3-2.8).
+"""RAFT v1 (basic and small) in Flax linen, inference only (facts: ../shared/fixtures/flow/README.md §2.3-2.8).
 
 ``RAFTv1(config)``: ``model.apply(variables, image1, image2, iters=20)`` with images (B, H, W, 3) float RGB in
 [0, 255], any H, W -> flow (B, H, W, 2) float32, channel 0 = dx. The official class needs H, W multiples of 8;

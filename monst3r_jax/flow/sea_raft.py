@@ -1,4 +1,4 @@
-"""SEA-RAFT (MonST3R's ``RAFT2``) in Flax linen, inference only (README §2.2-2.8).
+"""SEA-RAFT (MonST3R's ``RAFT2``) in Flax linen, inference only (facts: ../shared/fixtures/flow/README.md §2.2-2.8).
 
 ``SEARAFT(config)``: ``model.apply(variables, image1, image2, iters=20)`` with images (B, H, W, 3) float RGB in
 [0, 255], any H, W (replicate-padded to a multiple of 8 inside, cropped back) -> flow (B, H, W, 2) float32,
