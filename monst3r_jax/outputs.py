@@ -16,19 +16,25 @@ official viser visualizer and evo read them unchanged:
 | reconstruction.npz | every array above in one file |
 | colmap/{cameras,images,points3D}.txt | static part as a COLMAP text model |
 | report.html, report_trajectory.svg, report_frames.png | static report: trajectory top view, frame strips |
+| monst3r_output.json | marker + metadata (version, date, command, input, weights, warnings, summary) |
+
+``--overwrite`` replaces only a folder recognisably ours (`is_output_folder`): one with the marker, or one
+holding nothing but the files above (an official demo folder, one from before the marker existed).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
+import re
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import PIL.Image
 
-from monst3r_jax.atomic import atomic_dir, refuse_non_empty
+from monst3r_jax.atomic import atomic_dir, refuse_non_empty, remove_stale_temporaries
 from monst3r_jax.eval.trajectory import read_intrinsics, read_tum, rotmat_to_quat_xyzw, write_intrinsics, write_tum
 
 
@@ -169,16 +175,93 @@ def write_glb(path: pathlib.Path, rec: Reconstruction, pts: np.ndarray, rgb: np.
     _write(path, points=[(world, np.asarray(rgb, np.uint8))] if len(world) else [], meshes=cones)
 
 
-def check_output_folder(out: str | os.PathLike, overwrite: bool = False) -> None:
-    """Raise FileExistsError when ``out`` exists and is not an empty folder, unless ``overwrite``. The
-    commands call it before their work, so a bad ``--output`` fails in a second rather than after the run."""
-    refuse_non_empty(out, overwrite)
+MARKER = "monst3r_output.json"
+# every name an output folder of ours (or the official demo's, or an eval sequence folder) may hold
+_OUR_NAMES = re.compile(r"^(pred_traj\.txt|pred_intrinsics\.txt|frame_\d+\.(npy|png)|(init_)?conf_\d+\.npy|"
+                        r"(enlarged_)?dynamic_mask_\d+\.png|scene\.glb|points\.ply|reconstruction\.npz|colmap|"
+                        r"report\.html|report_\w+\.(svg|png)|demo\.txt|metrics\.json|run\.json|"
+                        + re.escape(MARKER) + r")$")
+
+
+def is_output_folder(folder: str | os.PathLike) -> bool:
+    """True when ``folder`` carries our marker file or holds only names an output folder has."""
+    folder = pathlib.Path(folder)
+    if (folder / MARKER).is_file():
+        return True
+    return all(_OUR_NAMES.match(p.name) for p in folder.iterdir())
+
+
+def _within(a: pathlib.Path, b: pathlib.Path) -> bool:
+    """a == b or a is inside b (both resolved)."""
+    return a == b or b in a.parents
+
+
+def refuse_overlap(out: str | os.PathLike, inputs, flag: str = "--output") -> None:
+    """Raise ValueError when the output folder is an input folder, contains one, or lies inside one.
+
+    inputs: (flag, path) pairs; a folder input (image folder, dataset root) is guarded both ways, a file
+    input (video, pairs file) only against an output that would hold it."""
+    o = pathlib.Path(out).resolve()
+    for name, p in inputs:
+        if p is None or not pathlib.Path(p).exists():
+            continue
+        p = pathlib.Path(p).resolve()
+        if p.is_dir() and _within(o, p):
+            raise ValueError(f"{flag} {out} is {'the' if o == p else 'inside the'} {name} folder {p}; "
+                             "choose an output folder outside the input")
+        if _within(p, o) and o != p:
+            raise ValueError(f"{flag} {out} contains the {name} {p}; choose an output folder outside the input")
+
+
+def check_writable_parent(out: str | os.PathLike, flag: str = "--output") -> None:
+    """Raise ValueError when ``out`` cannot be created: its nearest existing ancestor is a file or is not
+    writable. Checked before the work, so the run does not fail after the computation."""
+    out = pathlib.Path(out).absolute()
+    anc = out if out.exists() else out.parent
+    while not anc.exists():
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ValueError(f"{flag} {out}: {anc} is a file, not a folder")
+    target = anc if anc != out else out.parent
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {out}: folder {target} is not writable")
+
+
+def check_output_folder(out: str | os.PathLike, overwrite: bool = False, inputs=(), flag: str = "--output") -> None:
+    """Raise (FileExistsError / ValueError, one line naming ``flag``) before any work when ``out`` cannot be
+    written: a file, a non-empty folder without ``overwrite``, with ``overwrite`` a folder that is not one
+    of our outputs (`is_output_folder`: its files are never deleted), an output overlapping one of
+    ``inputs`` ((name, path) pairs, see `refuse_overlap`), or an unwritable / file parent."""
+    out = pathlib.Path(out)
+    refuse_overlap(out, inputs, flag)
+    check_writable_parent(out, flag)
+    remove_stale_temporaries(out)
+    refuse_non_empty(out, overwrite, hint="use --overwrite to replace it")
+    if overwrite and out.is_dir() and any(out.iterdir()) and not is_output_folder(out):
+        other = sorted(p.name for p in out.iterdir() if not _OUR_NAMES.match(p.name))
+        raise FileExistsError(f"{flag} {out} is not a monst3r-jax output folder (it holds {', '.join(other[:3])}"
+                              f"{' ...' if len(other) > 3 else ''}); --overwrite only replaces our own outputs")
+
+
+def marker_text(meta: dict) -> str:
+    """JSON of the marker file: the package version, the write date and ``meta`` (input, weights, command,
+    warnings, ... as the command gave them)."""
+    import datetime
+
+    from monst3r_jax import __version__
+
+    info = {"monst3r_jax_output": 1, "version": __version__,
+            "written": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+            **{str(k): v for k, v in meta.items()}}
+    return json.dumps(info, indent=1, default=str) + "\n"
 
 
 def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: bool = False,
                         min_conf_thr: float = 1.1, tum_standard: bool = False, mask_dilation: int = 3,
-                        glb: bool = True, colmap: bool = True, report: bool = True) -> pathlib.Path:
-    """Write `rec` into `out` atomically; refuse a non-empty `out` unless `overwrite`."""
+                        glb: bool = True, colmap: bool = True, report: bool = True,
+                        gt_c2w: np.ndarray | None = None) -> pathlib.Path:
+    """Write `rec` into `out` atomically; refuse a non-empty `out` unless `overwrite` (and, even then, a
+    folder that is not one of our outputs). gt_c2w: (N, 4, 4) ground truth for the report's trajectory."""
     out = pathlib.Path(out)
     check_output_folder(out, overwrite)
     n, h, w = rec.depths.shape
@@ -189,8 +272,9 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
             raise ValueError(f"Reconstruction.{name} has shape {np.shape(arr)}, expected {shape}")
     dyn = rec.dynamic_masks.astype(bool)
     world = rec.world_points()
-    keep = rec.conf > min_conf_thr
-    glb_keep = rec.init_conf > min_conf_thr
+    finite = np.isfinite(world).all(-1)  # a diverged solve is reported by the health checks, not a writer crash
+    keep = (rec.conf > min_conf_thr) & finite
+    glb_keep = (rec.init_conf > min_conf_thr) & finite
 
     def frames(tmp):
         for i in range(n):
@@ -223,16 +307,38 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
         if report:
             from monst3r_jax.report import write_report
 
-            write_report(tmp, rec, rec.meta)
+            write_report(tmp, rec, rec.meta, gt_c2w=gt_c2w)
+
+    def marker(tmp):
+        (tmp / MARKER).write_text(marker_text(rec.meta))
 
     with atomic_dir(out) as tmp:
         # independent files, written side by side (PNG/zlib encoding and the plots release the GIL): the
         # room_orbit folder (24 frames at 144x256) took 2.9-3.2 s in sequence, 2.3-2.7 s side by side
-        with ThreadPoolExecutor(max_workers=5) as pool:
-            jobs = [pool.submit(job, tmp) for job in (html, npz, scene, frames, small)]
-        for job in jobs:
-            job.result()  # re-raises the first failure; atomic_dir then removes the folder
+        _run_writers(tmp, (html, npz, scene, frames, small, marker))
     return out
+
+
+def _run_writers(tmp: pathlib.Path, jobs) -> None:
+    """Run ``jobs(tmp)`` on threads; re-raise the first failure only once every writer has stopped, so that
+    none writes into (and re-creates) the temporary folder after `atomic_dir` removed it. A Ctrl-C while
+    waiting cancels the writers not yet started and still waits for the running ones (a second or so)."""
+    pool = ThreadPoolExecutor(max_workers=5)
+    futures = [pool.submit(job, tmp) for job in jobs]
+    try:
+        for f in futures:
+            f.result()
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        while True:
+            try:
+                pool.shutdown(wait=True)
+                break
+            except KeyboardInterrupt:  # a repeated Ctrl-C: keep waiting, the writers are short
+                continue
+        raise
+    pool.shutdown(wait=True)
 
 
 def read_output_folder(folder: str | os.PathLike, scalar_first: bool = True) -> Reconstruction:

@@ -173,6 +173,52 @@ def depth_metrics(pred1: dict, view1: dict) -> dict:
     return {"depth_absrel": absrel, "depth_delta1": delta}
 
 
+# ------------------------------------------------------------------------------------------- run folder
+RUN_ITEMS = ("checkpoints", "logs", "config.json")  # what a training run writes into its workdir
+
+
+def checkpoint_steps(workdir: str | Path) -> list[int]:
+    """Steps of the checkpoints in ``workdir/checkpoints`` (orbax step folders), without opening them."""
+    d = Path(workdir) / "checkpoints"
+    return sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit()) if d.is_dir() else []
+
+
+def prepare_workdir(workdir: str | Path, resume: bool = False, overwrite: bool = False) -> None:
+    """Refuse a ``workdir`` that holds checkpoints unless ``resume`` (continue) or ``overwrite`` (start over:
+    its checkpoints/, logs/ and config.json are deleted; any other file in it is left alone)."""
+    import shutil
+
+    workdir = Path(workdir)
+    if workdir.exists() and not workdir.is_dir():
+        raise ValueError(f"--workdir {workdir} exists and is not a folder")
+    steps = checkpoint_steps(workdir)
+    if steps and not (resume or overwrite):
+        raise FileExistsError(f"--workdir {workdir} holds checkpoints (steps {', '.join(map(str, steps[-3:]))}): "
+                              "pass --resume to continue or --overwrite to start over")
+    if overwrite:
+        for name in RUN_ITEMS:
+            p = workdir / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+
+
+def drop_metrics_after(path: str | Path, step: int) -> int:
+    """Rewrite the metrics.jsonl at ``path`` without the rows of steps > ``step`` (logged by a run after its
+    last checkpoint, and logged again by the resumed run). Returns the number of rows dropped."""
+    from monst3r_jax.atomic import atomic_write_text
+
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    lines = path.read_text().splitlines(keepends=True)
+    keep = [ln for ln in lines if not ln.strip() or json.loads(ln).get("step", 0) <= step]
+    if len(keep) != len(lines):
+        atomic_write_text(path, "".join(keep))
+    return len(lines) - len(keep)
+
+
 # --------------------------------------------------------------------------------------------- trainer
 class Trainer:
     def __init__(self, cfg: TrainConfig, workdir: str | Path | None = None, devices=None, verbose: bool = True):
@@ -267,9 +313,13 @@ class Trainer:
     def fit(self, resume: bool = False, total_steps: int | None = None) -> dict:
         """Train until `total_steps` micro-steps (default cfg's). Returns {'loss': [(step, loss)], 'eval':
         [(step, metrics)], 'steps_per_s'}."""
-        if resume and self.ckpt.latest_step() is not None:
-            s = self.restore()
-            if self.verbose:
+        if resume:
+            s = self.restore() if self.ckpt.latest_step() is not None else 0
+            if self.is_main:  # the rows past the checkpoint are about to be logged again
+                self.writer.close()
+                drop_metrics_after(self.workdir / "logs" / "metrics.jsonl", s)
+                self.writer = MetricWriter(self.workdir / "logs", enabled=True, stdout=self.writer.stdout)
+            if self.verbose and s:
                 print(f"resumed from {self.ckpt.directory}/{s} at epoch {self.position[0]} step {self.position[1]}")
         total = self.total_steps if total_steps is None else total_steps
         hist = {"loss": [], "eval": []}

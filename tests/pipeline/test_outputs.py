@@ -102,8 +102,8 @@ def test_refuses_overwrite_and_is_atomic(tmp_path, monkeypatch):
 def test_report_written(tmp_path):
     import xml.etree.ElementTree as ET
 
-    from monst3r_jax.colormaps import colormap, normalise
-    from monst3r_jax.report import _strip_indices, frames_mosaic
+    from monst3r_jax.colormaps import colormap
+    from monst3r_jax.report import _strip_indices, frames_mosaic, row_range
 
     rec = _rec(n=4)
     rec.meta = {"pairs": 12}
@@ -128,7 +128,8 @@ def test_report_written(tmp_path):
     h, w = rec.depths.shape[1:]
     np.testing.assert_array_equal(img[18:18 + h, 110:110 + w], rec.images[0])
     y1 = 18 + (h + 4)
-    np.testing.assert_array_equal(img[y1:y1 + h, 110:110 + w], colormap("turbo", normalise(rec.depths[0])))
+    lo, hi = row_range(rec.depths[_strip_indices(4)])  # one scale per row, shown by its colour bar
+    np.testing.assert_array_equal(img[y1:y1 + h, 110:110 + w], colormap("turbo", (rec.depths[0] - lo) / (hi - lo)))
     y2 = 18 + 2 * (h + 4)
     np.testing.assert_array_equal(img[y2 + 5, 110 + 7], (0.5 * rec.images[0, 5, 7] + [127.5, 0, 0]).astype(np.uint8))
     np.testing.assert_array_equal(img[y2 + 4, 110 + 7], rec.images[0, 4, 7])  # off the mask: unchanged
@@ -159,7 +160,8 @@ def test_align_command_refuses_a_non_empty_output_before_any_work(tmp_path, monk
     out.mkdir()
     (out / "keep.txt").write_text("x")
     monkeypatch.setattr(pairs_io, "load_pairs", lambda *a, **k: pytest.fail("pairs loaded before the check"))
-    assert main(["align", "--pairs", str(tmp_path / "missing.npz"), "--output", str(out)]) == 2
+    (tmp_path / "p.npz").write_bytes(b"")
+    assert main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(out)]) == 2
     assert f"output folder {out} exists and is not empty" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "x"
 
