@@ -3,6 +3,9 @@
 Each command module exposes ``add_parser(subparsers)`` (registering its own sub-parser) and
 ``run(args) -> int``. Modules are imported lazily so that ``monst3r-jax --help`` stays fast and a
 broken optional dependency of one command does not break the others.
+
+Exit codes: 0 done, 1 failed (an I/O error such as a full disk), 2 bad input (a one-line error naming the
+option or file), 130 interrupted (Ctrl-C). ``MONST3R_DEBUG=1`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -20,8 +23,18 @@ class UserError(Exception):
     """An error caused by the user's input: printed as one line, exit code 2."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage is one `-h` away) and exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="monst3r-jax", description=__doc__.splitlines()[0])
+    from monst3r_jax import __version__
+
+    parser = OneLineParser(prog="monst3r-jax", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"monst3r-jax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in COMMANDS:
         try:
@@ -35,6 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split()) or type(e).__name__
+    if isinstance(e, OSError) and not isinstance(e, (FileNotFoundError, FileExistsError)) and e.filename:
+        text = f"{e.strerror or text}: {e.filename}"
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -46,13 +66,25 @@ def main(argv: list[str] | None = None) -> int:
 
     enable_compilation_cache()
     tune_malloc()
+    debug = bool(os.environ.get("MONST3R_DEBUG"))
     try:
         return int(args._run(args) or 0)
-    except (UserError, FileNotFoundError, FileExistsError, ValueError) as e:
-        if os.environ.get("MONST3R_DEBUG"):
+    except KeyboardInterrupt:
+        if debug:
             raise
-        print(f"monst3r-jax {args.command}: error: {e}", file=sys.stderr)
+        print(f"monst3r-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (UserError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+            ValueError) as e:
+        if debug:
+            raise
+        print(f"monst3r-jax {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except OSError as e:  # disk full, permission denied half-way, ...
+        if debug:
+            raise
+        print(f"monst3r-jax {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -72,12 +72,30 @@ def crop_image(img: PIL.Image.Image, size: int = 512, square_ok: bool = False) -
     return img.crop(box)
 
 
+def _to_rgb(img: PIL.Image.Image, path) -> PIL.Image.Image:
+    """Any bit depth / channel layout -> 8-bit RGB. Grayscale, palette and CMYK convert as PIL does; the
+    alpha channel of RGBA / LA is dropped (the network sees the colour as stored); 16-bit grayscale ("I;16*",
+    or "I" as PIL opens a 16-bit PNG) is scaled by 255/65535, where PIL's own convert would clip every
+    value above 255 to white. Float images are refused."""
+    if img.mode.startswith("I;16") or img.mode == "I":
+        a = np.asarray(img, dtype=np.float64)
+        if a.min() < 0 or a.max() > 65535:
+            raise InputError(f"image {path}: {img.mode} values {a.min():.0f}..{a.max():.0f} are not 16-bit")
+        gray = np.round(a * (255.0 / 65535.0)).astype(np.uint8)
+        return PIL.Image.fromarray(gray, "L").convert("RGB")
+    if img.mode == "F":
+        raise InputError(f"image {path}: floating-point images are not supported; save it as 8/16-bit PNG or JPEG")
+    return img.convert("RGB")
+
+
 def _open_image(path: pathlib.Path) -> PIL.Image.Image:
     try:
         img = PIL.Image.open(path)
         img = PIL.ImageOps.exif_transpose(img)
-        return img.convert("RGB")  # grayscale / RGBA / palette -> RGB (documented behaviour)
-    except (OSError, SyntaxError) as e:
+        return _to_rgb(img, path)
+    except (OSError, SyntaxError, ValueError) as e:
+        if isinstance(e, InputError):
+            raise
         raise InputError(f"cannot read image {path}: {e}") from None
 
 

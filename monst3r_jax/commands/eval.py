@@ -27,6 +27,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from monst3r_jax.commands.common import nonneg_int, positive_int
+
 # = sorted(monst3r_jax.eval.benchmarks.BENCHMARKS) + synthetic (kept literal so that building the CLI parser
 # does not import numpy/scipy; a test checks they agree)
 BENCHMARK_NAMES = ("bonn_depth", "bonn_pose", "davis", "kitti_depth", "nyu_depth", "scannet_pose", "sintel_depth",
@@ -39,23 +41,48 @@ EVAL_FLOW_LOSS_THRE = 20.0  # the eval scripts' value (the demo uses 25), PIPELI
 
 
 def add_parser(sub):
-    p = sub.add_parser("eval", help="evaluate on a benchmark (pose ATE/RPE, video depth), resumable")
-    p.add_argument("--benchmark", required=True, choices=BENCHMARK_NAMES)
-    p.add_argument("--data", required=True, help="dataset root (see `monst3r-jax eval -h`)")
+    import argparse
+
+    p = sub.add_parser("eval", help="evaluate on a benchmark (pose ATE/RPE, video depth), resumable",
+                       description=__doc__.replace("``", "`"), formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--benchmark", required=True, choices=BENCHMARK_NAMES, help="which benchmark (see above)")
+    p.add_argument("--data", required=True, help="dataset root for the benchmark (what each expects: see above)")
     p.add_argument("--output", required=True, help="output folder: one sub-folder per sequence + tables")
     p.add_argument("--weights", default=None, help="checkpoint for reconstructions that are missing")
-    p.add_argument("--seq", action="append", default=None, help="evaluate only this sequence (repeatable)")
-    p.add_argument("--frames", type=int, default=0, help="only the first N frames of each sequence (0: all)")
+    p.add_argument("--seq", action="append", default=None,
+                   help="evaluate only this sequence (repeatable; an unknown name lists the valid ones)")
+    p.add_argument("--frames", type=_frames_arg, default=0,
+                   help="only the first N frames of each sequence (0: all; otherwise >= 2)")
     p.add_argument("--size", type=int, default=512, choices=(224, 512), help="network input size")
     p.add_argument("--solver", choices=("lm", "adam"), default=None,
                    help="global alignment solver (default lm; adam = the paper's loop)")
-    p.add_argument("--niter", type=int, default=300, help="Adam iterations (also sets the flow-term start)")
-    p.add_argument("--lm-iters", type=int, default=None, help="cap on LM iterations")
-    p.add_argument("--batch-size", type=int, default=16, help="network batch size")
+    p.add_argument("--niter", type=nonneg_int, default=300, help="Adam iterations (also sets the flow-term start)")
+    p.add_argument("--lm-iters", type=positive_int, default=None, help="cap on LM iterations")
+    p.add_argument("--batch-size", type=positive_int, default=16, help="network batch size (pairs per call)")
     p.add_argument("--overwrite", action="store_true", help="recompute metrics even if metrics.json exists")
     p.add_argument("--official-quat-quirk", action="store_true",
                    help="TUM/Bonn: misread GT quaternions as the official code does (changes RPE only)")
     return p
+
+
+def _frames_arg(text: str) -> int:
+    import argparse
+
+    v = nonneg_int(text)
+    if v == 1:
+        raise argparse.ArgumentTypeError("expected 0 (all) or an integer >= 2, got '1'")
+    return v
+
+
+def _check_seq(args, names) -> None:
+    """--seq names that are not sequences of the benchmark: one line listing the valid ones."""
+    from monst3r_jax.cli import UserError
+
+    unknown = sorted(set(args.seq or ()) - set(names))
+    if unknown:
+        valid = ", ".join(sorted(names)[:30]) + (" ..." if len(names) > 30 else "")
+        raise UserError(f"--seq {', '.join(unknown)}: no such sequence in {args.data} ({args.benchmark}); "
+                        f"valid: {valid or '(none found)'}")
 
 
 class _NetworkReconstructor:
@@ -141,7 +168,9 @@ def _synthetic_items(args, out: Path):
         synthetic_scenes,
     )
 
-    for scene in synthetic_scenes(args.data):
+    scenes = list(synthetic_scenes(args.data))
+    _check_seq(args, [s.name for s in scenes])
+    for scene in scenes:
         if args.seq and scene.name not in args.seq:
             continue
         c2w, depth = load_synthetic_gt(scene)
@@ -167,7 +196,9 @@ def _benchmark_items(args, out: Path, recon: _NetworkReconstructor):
     if args.benchmark in ("tum_pose", "bonn_pose", "bonn_depth"):
         kw["official_quat_quirk"] = args.official_quat_quirk
     run = {**spec["run"]}
-    for s in load_benchmark(args.benchmark, args.data, **kw):
+    seqs = list(load_benchmark(args.benchmark, args.data, **kw))
+    _check_seq(args, [s.name for s in seqs])
+    for s in seqs:
         if args.seq and s.name not in args.seq:
             continue
         n = min(args.frames, len(s.images)) if args.frames else len(s.images)
@@ -201,17 +232,23 @@ def _synthetic_comparison(args, out: Path, results: dict) -> str:
 
 
 def run(args) -> int:
+    from monst3r_jax.cli import UserError
     from monst3r_jax.eval.runner import evaluate_sequences
     from monst3r_jax.eval.table import write_table
+    from monst3r_jax.outputs import check_writable_parent, refuse_overlap
 
-    if args.frames < 0 or args.frames == 1:
-        raise ValueError(f"--frames must be 0 (all) or >= 2, got {args.frames}")
     out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    if not Path(args.data).is_dir():
+        raise UserError(f"--data {args.data}: no such folder")
+    refuse_overlap(out, [("--data", args.data)])
+    check_writable_parent(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--output {out} exists and is not a folder")
     if args.benchmark == "synthetic":
-        items = _synthetic_items(args, out)
+        items = list(_synthetic_items(args, out))  # lists: a bad --seq fails before anything is written
     else:
-        items = _benchmark_items(args, out, _NetworkReconstructor(args))
+        items = list(_benchmark_items(args, out, _NetworkReconstructor(args)))
+    out.mkdir(parents=True, exist_ok=True)
     results = evaluate_sequences(items, out, overwrite=args.overwrite,
                                  error_log_dataset=ERROR_LOG_DATASET.get(args.benchmark))
     if not results:

@@ -314,18 +314,27 @@ def format_error_log(dataset: str, per_seq: list[tuple[str, dict | None]], avera
     """per_seq: [(seq, {'ate','rpe_trans','rpe_rot'} or None for no GT)] in run order; average: same keys."""
     text = ""
     for seq, p in per_seq:
-        a, t, r = (0.0, 0.0, 0.0) if p is None else (p[k] for k in POSE_KEYS)
-        text += f"{dataset}-{seq: <16} | ATE: {a:.5f}, RPE trans: {t:.5f}, RPE rot: {r:.5f}\n"
-        text += f"{a:.5f}\n{t:.5f}\n{r:.5f}\n"
-    a, t, r = (average[k] for k in POSE_KEYS)
-    return text + f"Average ATE: {a:.5f}, Average RPE trans: {t:.5f}, Average RPE rot: {r:.5f}\n"
+        # no GT (DAVIS): "n/a" where the official file has 0.00000, which reads as a perfect score
+        a, t, r = (_fmt5(None),) * 3 if p is None else (_fmt5(p[k]) for k in POSE_KEYS)
+        text += f"{dataset}-{seq: <16} | ATE: {a}, RPE trans: {t}, RPE rot: {r}\n"
+        text += f"{a}\n{t}\n{r}\n"
+    a, t, r = (_fmt5(average[k]) for k in POSE_KEYS)
+    return text + f"Average ATE: {a}, Average RPE trans: {t}, Average RPE rot: {r}\n"
+
+
+def _fmt5(v) -> str:
+    return "n/a" if v is None or v != v else f"{v:.5f}"
+
+
+def _parse5(text: str) -> float:
+    return float("nan") if text == "n/a" else float(text)
 
 
 def error_log_average(metric_files) -> dict[str, float]:
-    """Unweighted mean of the rmse values in ``*_eval_metric.txt`` files (0 for each key when none)."""
+    """Unweighted mean of the rmse values in ``*_eval_metric.txt`` files (NaN, written n/a, when none)."""
     parsed = [read_eval_metric_txt(f) for f in metric_files]
     if not parsed:
-        return {k: 0.0 for k in POSE_KEYS}
+        return {k: float("nan") for k in POSE_KEYS}
     return {k: float(sum(p[k]["rmse"] for p in parsed) / len(parsed)) for k in POSE_KEYS}
 
 
@@ -348,11 +357,11 @@ def read_error_log(path) -> dict:
         m = _LOG_LINE.match(line)
         if m:
             out["dataset"] = m["dataset"]
-            out["sequences"][m["seq"]] = {k: float(m[k]) for k in POSE_KEYS}
+            out["sequences"][m["seq"]] = {k: _parse5(m[k]) for k in POSE_KEYS}
             continue
         m = _AVG_LINE.match(line)
         if m:
-            out["average"] = dict(zip(POSE_KEYS, map(float, m.groups()), strict=True))
+            out["average"] = dict(zip(POSE_KEYS, map(_parse5, m.groups()), strict=True))
     if out["average"] is None:
         raise ValueError(f"{path}: no 'Average ATE: ...' line (not an error log)")
     return out

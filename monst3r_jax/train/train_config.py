@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import importlib.machinery
 import importlib.util
 import typing
 from dataclasses import dataclass, field
@@ -79,6 +80,15 @@ class TrainConfig:
     seed: int = 0
     workdir: str = "runs/default"
 
+    def __post_init__(self):
+        for name in ("total_steps", "eval_every_steps", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.log_every < 1:
+            raise ValueError(f"log_every must be >= 1, got {self.log_every}")
+        if self.eval_every_epochs < 0:
+            raise ValueError(f"eval_every_epochs must be >= 0, got {self.eval_every_epochs}")
+
 
 # --------------------------------------------------------------------------------------- overrides
 def _coerce(value: str, current: Any, hint: Any) -> Any:
@@ -116,7 +126,21 @@ def override(cfg: Any, key: str, value: str) -> Any:
     if rest:
         return dataclasses.replace(cfg, **{head: override(cur, rest, value)})
     hint = typing.get_type_hints(type(cfg)).get(head)
-    return dataclasses.replace(cfg, **{head: _coerce(value, cur, hint)})
+    new = _coerce(value, cur, hint)
+    _check_type(head, value, new, cur)
+    return dataclasses.replace(cfg, **{head: new})
+
+
+def _check_type(name: str, text: str, new: Any, cur: Any) -> None:
+    """A value of another kind than the field's current one (an int field given 'abc') is refused."""
+    if cur is None or new is None:
+        return
+    kinds = {bool: (bool,), int: (int,), float: (int, float), str: (str,), tuple: (tuple,)}
+    for kind, ok in kinds.items():
+        if type(cur) is kind:
+            if not isinstance(new, ok) or (kind is not bool and isinstance(new, bool)):
+                raise ValueError(f"{name} expects {'a number' if kind is float else kind.__name__}, got {text!r}")
+            return
 
 
 def apply_overrides(cfg: TrainConfig, items: list[str] | None) -> TrainConfig:
@@ -134,9 +158,16 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> TrainCo
     p = Path(spath)
     if not p.is_file():
         raise FileNotFoundError(f"config file {p} not found")
-    spec = importlib.util.spec_from_file_location(f"_monst3r_cfg_{p.stem}", p)
+    # an explicit source loader: any file name is read as Python (spec_from_file_location wants '.py')
+    loader = importlib.machinery.SourceFileLoader(f"_monst3r_cfg_{p.stem}", str(p))
+    spec = importlib.util.spec_from_loader(loader.name, loader)
     mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    try:
+        loader.exec_module(mod)
+    except (SyntaxError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p} is not a Python config file ({type(e).__name__}: {e})") from None
+    except Exception as e:  # the config's own code failed: one line, not its traceback
+        raise ValueError(f"{p}: running the config failed ({type(e).__name__}: {e})") from None
     if not hasattr(mod, "get_config"):
         raise ValueError(f"{p}: defines no get_config()")
     cfg = mod.get_config(arg) if arg else mod.get_config()

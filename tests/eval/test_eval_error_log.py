@@ -1,7 +1,8 @@
 """``_error_log.txt``: the official eval_pose run summary (dust3r/pose_eval.py). Per sequence the line
-"{dataset}-{seq:<16} | ATE: a, RPE trans: t, RPE rot: r" then a, t, r alone on one line each (5 decimals, 0 for
-a sequence without GT), then "Average ATE: ..., Average RPE trans: ..., Average RPE rot: ..." = the unweighted
-mean of the rmse values parsed from the ``*_eval_metric.txt`` files (printed with 6 decimals)."""
+"{dataset}-{seq:<16} | ATE: a, RPE trans: t, RPE rot: r" then a, t, r alone on one line each (5 decimals; n/a
+for a sequence without GT, where the official file has 0, which reads as a perfect score), then "Average ATE:
+..., Average RPE trans: ..., Average RPE rot: ..." = the unweighted mean of the rmse values parsed from the
+``*_eval_metric.txt`` files (printed with 6 decimals)."""
 
 import json
 
@@ -22,8 +23,8 @@ def test_format_layout_by_hand():
     assert text.splitlines() == [
         "tum-walking_xyz      | ATE: 0.12346, RPE trans: 0.02000, RPE rot: 1.50000",
         "0.12346", "0.02000", "1.50000",
-        "tum-a_very_long_sequence_name | ATE: 0.00000, RPE trans: 0.00000, RPE rot: 0.00000",
-        "0.00000", "0.00000", "0.00000",
+        "tum-a_very_long_sequence_name | ATE: n/a, RPE trans: n/a, RPE rot: n/a",
+        "n/a", "n/a", "n/a",
         "Average ATE: 0.25000, Average RPE trans: 0.33333, Average RPE rot: 2.00000",
     ]
 
