@@ -60,15 +60,23 @@ def build_scene(server, rec: Reconstruction, conf_threshold: float = 1.105, max_
     return gui_time, gui_conf
 
 
-def serve(folder, host: str = "127.0.0.1", port: int = 8080, block: bool = True):
-    """Start the viewer on `folder`; returns the server when `block` is False."""
+VIEWER_EXTRA = "the viewer needs viser: pip install 'monst3r-jax[viewer]'"
+
+
+def serve(folder, host: str = "127.0.0.1", port: int = 8080, block: bool = True, on_ready=None):
+    """Start the viewer on `folder`; returns the server when `block` is False.
+
+    on_ready(url) is called once the server listens, with the port viser really bound (it moves to the
+    next free one when ``port`` is taken). Raises ImportError naming the ``[viewer]`` extra without viser."""
     try:
         import viser
-    except ImportError as e:
-        raise RuntimeError("the viewer needs viser: pip install 'monst3r-jax[viewer]'") from e
+    except ImportError:
+        raise ImportError(VIEWER_EXTRA) from None
     rec = read_output_folder(folder)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     build_scene(server, rec)
+    if on_ready is not None:
+        on_ready(f"http://{server.get_host()}:{server.get_port()}")
     if block:
         server.sleep_forever()
     return server

@@ -4,6 +4,15 @@ from __future__ import annotations
 
 import time
 
+from monst3r_jax.commands.common import (
+    add_feedback_flags,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    ratio,
+)
+
 
 def add_parser(sub):
     p = sub.add_parser("align", help="global alignment of a saved-pairs file, writing the official output folder")
@@ -13,18 +22,23 @@ def add_parser(sub):
                    help="adam = the paper's 300 Adam iterations; lm = second-order (default, or adam with --parity)")
     p.add_argument("--parity", action="store_true",
                    help="reproduce the official pipeline's quirks (stale MST focal, min-max self masks)")
-    p.add_argument("--niter", type=int, default=300)
-    p.add_argument("--lm-iters", type=int, default=None)
-    p.add_argument("--schedule", choices=("linear", "cosine"), default="linear")
-    p.add_argument("--lr", type=float, default=0.01)
-    p.add_argument("--flow-loss-weight", type=float, default=0.01)
-    p.add_argument("--translation-weight", type=float, default=1.0)
-    p.add_argument("--temporal-smoothing-weight", type=float, default=0.01)
-    p.add_argument("--chunk-size", type=int, default=8, help="edges per chunk inside the objective (memory)")
+    p.add_argument("--niter", type=nonneg_int, default=300,
+                   help="Adam iterations (also sets when the flow term starts) (default 300)")
+    p.add_argument("--lm-iters", type=positive_int, default=None, help="cap on LM iterations (default: solver's)")
+    p.add_argument("--schedule", choices=("linear", "cosine"), default="linear", help="Adam learning-rate schedule")
+    p.add_argument("--lr", type=positive_float, default=0.01, help="Adam learning rate (default 0.01)")
+    p.add_argument("--flow-loss-weight", type=nonneg_float, default=0.01,
+                   help="weight of the optical-flow term (0: off, no flow) (default 0.01)")
+    p.add_argument("--translation-weight", type=nonneg_float, default=1.0,
+                   help="weight of the translation part of the temporal smoothing (default 1.0)")
+    p.add_argument("--temporal-smoothing-weight", type=nonneg_float, default=0.01,
+                   help="weight of the camera-motion smoothness term (default 0.01)")
+    p.add_argument("--chunk-size", type=positive_int, default=8,
+                   help="edges per chunk inside the objective (memory) (default 8)")
     p.add_argument("--window-wise", action="store_true",
                    help="window-wise alignment for long videos (frozen overlap frames, align/window.py)")
-    p.add_argument("--window-size", type=int, default=100, help="frames per window (window-wise)")
-    p.add_argument("--window-overlap", type=float, default=0.5, help="overlap ratio of consecutive windows")
+    p.add_argument("--window-size", type=_window_size, default=100, help="frames per window (window-wise)")
+    p.add_argument("--window-overlap", type=ratio, default=0.5, help="overlap ratio of consecutive windows")
     p.add_argument("--prev-output", default=None,
                    help="continue a previous output folder: its last int(size*overlap) frames are the first frames "
                         "of --pairs and stay frozen (implies --window-wise)")
@@ -33,25 +47,57 @@ def add_parser(sub):
                    help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
                         "as the official demo does (off without it)")
     p.add_argument("--sam2-config", default="sam2.1_hiera_l", help="SAM2 config: variant name or yaml path")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace --output if it is an earlier output folder")
+    add_feedback_flags(p)
     return p
+
+
+def _window_size(text: str) -> int:
+    import argparse
+
+    v = positive_int(text)
+    if v < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 2, got {text!r}")
+    return v
+
+
+def _check(args) -> None:
+    import pathlib
+
+    from monst3r_jax.cli import UserError
+    from monst3r_jax.outputs import check_output_folder
+
+    if not pathlib.Path(args.pairs).is_file():
+        raise UserError(f"--pairs {args.pairs}: no such file")
+    if args.prev_output is not None and not (pathlib.Path(args.prev_output) / "pred_traj.txt").is_file():
+        raise UserError(f"--prev-output {args.prev_output} is not an output folder (no pred_traj.txt)")
+    if args.sam2_weights is not None and (args.window_wise or args.prev_output is not None):
+        raise UserError("--sam2-weights is not available with --window-wise / --prev-output")
+    if args.sam2_weights is not None and not pathlib.Path(args.sam2_weights).exists():
+        raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
+    check_output_folder(args.output, args.overwrite,
+                        inputs=[("pairs file", args.pairs), ("--prev-output", args.prev_output)])
 
 
 def run(args) -> int:
     from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
-    from monst3r_jax.outputs import Reconstruction, check_output_folder, write_output_folder
+    from monst3r_jax.commands.common import Console, command_line, now
+    from monst3r_jax.commands.reconstruct import write_result
+    from monst3r_jax.health import check_reconstruction
+    from monst3r_jax.outputs import Reconstruction
     from monst3r_jax.pipeline import output_masks
     from monst3r_jax.sam2.refiner import refiner_or_none
     from monst3r_jax.utils import peak_rss_mb
 
     t0 = time.perf_counter()
-    check_output_folder(args.output, args.overwrite)
-    if args.sam2_weights is not None and (args.window_wise or args.prev_output is not None):
-        raise ValueError("--sam2-weights is not available with --window-wise / --prev-output")
+    con = Console.of(args)
+    _check(args)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     pairs = load_pairs(args.pairs)
+    con.start("align", {"frames": pairs.n_frames, "size": "x".join(map(str, pairs.hw)), "pairs": pairs.n_edges,
+                        "solver": args.solver or ("adam" if args.parity else "lm")})
     cfg = AlignConfig(niter=args.niter, schedule=args.schedule, lr=args.lr, flow_loss_weight=args.flow_loss_weight,
                       translation_weight=args.translation_weight,
                       temporal_smoothing_weight=args.temporal_smoothing_weight, chunk_size=args.chunk_size,
@@ -72,9 +118,7 @@ def run(args) -> int:
                          pts3d=res.pts3d,
                          meta={"pairs": n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
                                "final objective": f"{res.losses['total']:.6g}"})
-    write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
-    print(f"aligned {n_frames} frames, {n_edges} pairs: "
-          + ", ".join(f"{k} {v:.1f}s" for k, v in res.timings.items())
-          + f"; objective {res.losses['total']:.6g}; total {time.perf_counter() - t0:.1f}s; "
-          f"peak RSS {peak_rss_mb():.0f} MB -> {args.output}")
+    rec.meta["peak RSS (MB)"] = f"{peak_rss_mb():.0f}"
+    write_result(args, con, rec, {"frames": n_frames, "input": str(args.pairs), "command": command_line(),
+                                  "date": now()}, check_reconstruction(rec), t0)
     return 0

@@ -14,20 +14,42 @@ import json
 import pathlib
 import time
 
+from monst3r_jax.commands.common import nonneg_int, positive_int
+
 BUNDLED = pathlib.Path(__file__).resolve().parents[1] / "assets" / "small_model"
 
 
 def add_parser(sub):
-    p = sub.add_parser("demo", help="run the pipeline on a bundled synthetic dynamic video and score it")
+    p = sub.add_parser("demo", help="run the pipeline on a bundled synthetic dynamic video and score it",
+                       description=__doc__.splitlines()[0])
     p.add_argument("--output", default="monst3r_demo", help="output folder (replaced if it holds a previous demo)")
-    p.add_argument("--frames", type=int, default=10)
-    p.add_argument("--height", type=int, default=64)
-    p.add_argument("--width", type=int, default=96)
-    p.add_argument("--scene", default="room_handheld", choices=("room_orbit", "room_handheld", "street_walk"))
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--solver", choices=("adam", "lm"), default="lm")
+    p.add_argument("--frames", type=_frames, default=10, help="frames of the clip (>= 2) (default 10)")
+    p.add_argument("--height", type=_side, default=64, help="frame height in px, a multiple of 16 (default 64)")
+    p.add_argument("--width", type=_side, default=96, help="frame width in px, a multiple of 16 (default 96)")
+    p.add_argument("--scene", default="room_handheld", choices=("room_orbit", "room_handheld", "street_walk"),
+                   help="which procedural scene (default room_handheld)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="random seed of the scene (default 0)")
+    p.add_argument("--solver", choices=("adam", "lm"), default="lm", help="global alignment solver (default lm)")
     p.add_argument("--simulate", action="store_true", help="use simulated predictions even if a model is bundled")
     return p
+
+
+def _frames(text: str) -> int:
+    import argparse
+
+    v = positive_int(text)
+    if v < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 2, got {text!r}")
+    return v
+
+
+def _side(text: str) -> int:
+    import argparse
+
+    v = positive_int(text)
+    if v % 16 or v < 32:
+        raise argparse.ArgumentTypeError(f"expected a multiple of 16, >= 32, got {text!r}")
+    return v
 
 
 def run(args) -> int:
@@ -43,9 +65,15 @@ def run(args) -> int:
     from monst3r_jax.simulate import simulate_pair_predictions
 
     t0 = time.perf_counter()
+    from monst3r_jax.health import check_reconstruction
+    from monst3r_jax.outputs import MARKER, check_writable_parent
+
     out = pathlib.Path(args.output)
-    if out.exists() and any(out.iterdir()) and not (out / "demo.txt").exists():
-        raise FileExistsError(f"{out} exists and is not a previous demo output; choose another --output")
+    check_writable_parent(out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--output {out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not ((out / "demo.txt").exists() or (out / MARKER).exists()):
+        raise FileExistsError(f"--output {out} exists and is not a previous demo output; choose another --output")
     scene = make_scene(args.scene, n_frames=args.frames, H=args.height, W=args.width, seed=args.seed)
     print(f"scene '{args.scene}': {args.frames} frames {args.height}x{args.width}, "
           f"{100 * scene.dynamic_mask.mean():.1f}% moving pixels")
@@ -86,7 +114,11 @@ def run(args) -> int:
                 "ATE": f"{pm['ate']:.4f}", "RPE trans": f"{pm['rpe_trans']:.4f}",
                 "RPE rot (deg)": f"{pm['rpe_rot']:.3f}", "AbsRel (median scale)": f"{dm['abs_rel']:.4f}",
                 "delta<1.25": f"{dm['delta_1_25']:.4f}"}
-    write_output_folder(out, rec, overwrite=True)
+    warnings = check_reconstruction(rec, weights=BUNDLED if use_model else None, synthetic_input=True)
+    for w in warnings:
+        print(f"warning: {w}")
+    rec.meta["warnings"] = warnings
+    write_output_folder(out, rec, overwrite=True, gt_c2w=scene.c2w)
     (out / "demo.txt").write_text("\n".join(f"{k}: {v}" for k, v in rec.meta.items()) + "\n")
     print(f"accuracy vs ground truth: ATE {pm['ate']:.4f}, RPE trans {pm['rpe_trans']:.4f}, "
           f"RPE rot {pm['rpe_rot']:.3f} deg, AbsRel {dm['abs_rel']:.4f}, delta<1.25 {dm['delta_1_25']:.4f}")

@@ -1,55 +1,161 @@
-"""`monst3r-jax reconstruct INPUT --weights W --output DIR`: the whole pipeline on a video or image folder."""
+"""`monst3r-jax reconstruct INPUT --weights W --output DIR`: the whole pipeline on a video or image folder.
+
+Every option and the input are checked before any work; the frames are loaded before the weights, so a bad
+input fails in a second. The output folder appears complete or not at all (see monst3r_jax.outputs).
+"""
 
 from __future__ import annotations
 
 import time
 
+from monst3r_jax.commands.common import add_feedback_flags, nonneg_int, positive_float, positive_int
+
+WEIGHT_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
+
 
 def add_parser(sub):
-    p = sub.add_parser("reconstruct", help="video / image folder -> poses, depth, masks, 4D point cloud")
-    p.add_argument("input", help="video file (.mp4/.avi/.mov) or folder of images")
-    p.add_argument("--weights", required=True, help=".pth, Hugging Face folder or repo id, or orbax folder")
-    p.add_argument("--output", required=True)
-    p.add_argument("--size", type=int, default=512, choices=(224, 512))
-    p.add_argument("--fps", type=float, default=0.0)
-    p.add_argument("--num-frames", type=int, default=200)
-    p.add_argument("--mode", choices=("optimize", "feedforward"), default="optimize")
-    p.add_argument("--scene-graph", default="swinstride-5-noncyclic")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--solver", choices=("adam", "lm"), default=None)
+    p = sub.add_parser("reconstruct", help="video / image folder -> poses, depth, masks, 4D point cloud",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("input",
+                   help="video file (.mp4/.avi/.mov), folder of images (.jpg/.png, sorted by name) or one image")
+    p.add_argument("--weights", required=True,
+                   help=".pth file, Hugging Face folder or repo id (org/name[@rev]), or orbax folder (convert)")
+    p.add_argument("--output", required=True,
+                   help="output folder (created; must be new or empty, or an earlier output with --overwrite)")
+    p.add_argument("--size", type=int, default=512, choices=(224, 512),
+                   help="network input size: 512 (long side) or 224 (square crop) (default 512)")
+    p.add_argument("--fps", type=positive_float, default=None,
+                   help="video: subsample to about this many frames per second (default: every frame)")
+    p.add_argument("--num-frames", type=positive_int, default=200, help="use at most the first N frames (default 200)")
+    p.add_argument("--mode", choices=("optimize", "feedforward"), default="optimize",
+                   help="optimize: global alignment (default); feedforward: pairs to the middle frame, PnP poses")
+    p.add_argument("--scene-graph", default="swinstride-5-noncyclic",
+                   help="pair graph, e.g. swinstride-5-noncyclic (default), complete, logwin-3, oneref-0")
+    p.add_argument("--batch-size", type=positive_int, default=16, help="pairs per network call (default 16)")
+    p.add_argument("--solver", choices=("adam", "lm"), default=None,
+                   help="global alignment solver: lm (default) or adam (the paper's loop; default with --parity)")
     p.add_argument("--parity", action="store_true", help="official quirks (see monst3r_jax.align.api)")
-    p.add_argument("--niter", type=int, default=300)
-    p.add_argument("--save-pairs", default=None, help="also write the saved-pairs .npz (re-run `align` on it)")
-    p.add_argument("--tum-standard", action="store_true")
+    p.add_argument("--niter", type=nonneg_int, default=300,
+                   help="Adam iterations (also sets when the flow term starts) (default 300)")
+    p.add_argument("--save-pairs", default=None,
+                   help="also write the network's pair predictions to this .npz (re-run `align` on it)")
+    p.add_argument("--tum-standard", action="store_true", help="pred_traj.txt quaternions scalar-last (x y z w)")
     p.add_argument("--sam2-weights", default=None,
                    help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
                         "as the official demo does (off without it)")
     p.add_argument("--sam2-config", default="sam2.1_hiera_l", help="SAM2 config: variant name or yaml path")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace --output if it is an earlier output folder")
+    add_feedback_flags(p)
     return p
+
+
+def check_weights_arg(weights: str) -> None:
+    """A local-looking --weights that does not exist fails now, not after the frames are loaded."""
+    import pathlib
+
+    from monst3r_jax.cli import UserError
+
+    p = pathlib.Path(weights).expanduser()
+    local = p.suffix.lower() in WEIGHT_SUFFIXES or weights.startswith((".", "/", "~")) or p.exists()
+    if local and not p.exists():
+        raise UserError(f"--weights {weights}: no such file or folder")
+
+
+def check_scene_graph(name: str, flag: str = "--scene-graph") -> None:
+    from monst3r_jax.align.graph import make_pairs
+    from monst3r_jax.cli import UserError
+
+    try:
+        make_pairs(12, name, symmetrize=False)
+    except ValueError as e:
+        raise UserError(f"{flag} {name}: {str(e).removeprefix('make_pairs: ')}") from None
+
+
+def _check(args):
+    import pathlib
+
+    from monst3r_jax.cli import UserError
+    from monst3r_jax.outputs import check_output_folder, check_writable_parent
+
+    if not pathlib.Path(args.input).exists():
+        raise UserError(f"input {args.input} does not exist")
+    check_weights_arg(args.weights)
+    check_scene_graph(args.scene_graph)
+    if args.sam2_weights is not None and not pathlib.Path(args.sam2_weights).exists():
+        raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
+    check_output_folder(args.output, args.overwrite, inputs=[("input", args.input), ("weights", args.weights)])
+    if args.save_pairs is not None:
+        sp, out = pathlib.Path(args.save_pairs).resolve(), pathlib.Path(args.output).resolve()
+        if out in sp.parents:
+            raise UserError(f"--save-pairs {args.save_pairs} is inside --output (which is replaced as a whole)")
+        if sp.is_dir():
+            raise UserError(f"--save-pairs {args.save_pairs} is a folder; give a .npz file name")
+        check_writable_parent(sp, "--save-pairs")
 
 
 def run(args) -> int:
     import pathlib
 
     from monst3r_jax.align.config import AlignConfig
+    from monst3r_jax.commands.common import Console, command_line, now
+    from monst3r_jax.health import check_reconstruction
+    from monst3r_jax.images import load_frames
+
+    con = Console.of(args)
+    _check(args)
+    t0 = time.perf_counter()
+    from monst3r_jax.align.graph import make_pairs
+    from monst3r_jax.pipeline import PipelineConfig, _graph, reconstruct
+
+    cfg = PipelineConfig(size=args.size, fps=args.fps or 0.0, num_frames=args.num_frames, mode=args.mode,
+                         scene_graph=args.scene_graph, batch_size=args.batch_size, solver=args.solver,
+                         parity=args.parity, align=AlignConfig(niter=args.niter), progress=con.progress)
+    frames = load_frames(args.input, size=cfg.size, fps=cfg.fps, num_frames=cfg.num_frames)
+    t_load = time.perf_counter() - t0
+    n, h, w = frames.images.shape[:3]
+    graph = "oneref_mid" if cfg.mode == "feedforward" else _graph(cfg, n)
+    n_pairs = len(make_pairs(n, graph, symmetrize=cfg.mode != "feedforward"))
+    import jax
+
+    dev = jax.devices()[0]
+    con.start("reconstruct", {"frames": n, "size": f"{h}x{w}", "weights": args.weights, "graph": graph,
+                              "pairs": n_pairs, "mode": cfg.mode, "device": f"{dev.platform} ({dev.device_kind})"})
     from monst3r_jax.io.checkpoint import load_model
-    from monst3r_jax.outputs import check_output_folder, write_output_folder
-    from monst3r_jax.pipeline import PipelineConfig, reconstruct
+
     from monst3r_jax.sam2.refiner import refiner_or_none
 
-    out = pathlib.Path(args.output)
-    check_output_folder(out, args.overwrite)
-    t0 = time.perf_counter()
     model, params = load_model(args.weights)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
-    cfg = PipelineConfig(size=args.size, fps=args.fps, num_frames=args.num_frames, mode=args.mode,
-                         scene_graph=args.scene_graph, batch_size=args.batch_size, solver=args.solver,
-                         parity=args.parity, align=AlignConfig(niter=args.niter))
-    rec = reconstruct(args.input, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
-    write_output_folder(out, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
-    summary = ", ".join(f"{k}: {v}" for k, v in rec.meta.items())
-    print(f"summary: {summary}; total {time.perf_counter() - t0:.1f}s")
-    print(f"wrote {out}")
+    rec = reconstruct(frames, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
+    rec.meta["time load (s)"] = f"{t_load:.2f}"  # the frames were loaded here, before the weights
+    write_result(args, con, rec, {"input": str(pathlib.Path(args.input).resolve()), "weights": args.weights,
+                                  "command": command_line(), "date": now(), "graph": graph},
+                 check_reconstruction(rec, weights=args.weights), t0)
     return 0
 
+
+def summary_fields(meta: dict) -> dict:
+    """rec.meta as the summary shows it: the stage times labelled honestly."""
+    out = {}
+    for k, v in meta.items():
+        if k in ("command", "warnings"):
+            continue
+        if k == "time flow (s)" and "time dynamic_masks (s)" in meta:
+            v = f"{v} (DIS flow runs beside the mask stage; this is the wait after it)"
+        out[k] = v
+    return out
+
+
+def write_result(args, con, rec, info: dict, warnings: list, t0: float) -> None:
+    """Warnings to the log, metadata + warnings into rec.meta (marker file, report), write, summary."""
+    from monst3r_jax.outputs import write_output_folder
+
+    for wmsg in warnings:
+        con.warn(wmsg)
+    rec.meta = {**info, **rec.meta, "warnings": list(warnings)}
+    t = time.perf_counter()
+    write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
+    rec.meta["time write (s)"] = f"{time.perf_counter() - t:.2f}"
+    rec.meta["total (s)"] = f"{time.perf_counter() - t0:.1f}"
+    con.summary("summary", summary_fields(rec.meta), warnings)
+    con.done(args.output)
