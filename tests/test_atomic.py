@@ -60,3 +60,63 @@ def test_refuse_non_empty(tmp_path):
     for overwrite in (False, True):  # a folder writer never replaces a file
         with pytest.raises(KeyError, match="is not a folder"):
             refuse_non_empty(f, overwrite, what="checkpoint folder", error=KeyError)
+
+
+def test_temporaries_follow_the_umask(tmp_path):
+    import os
+
+    old = os.umask(0o027)
+    try:
+        atomic_write_text(tmp_path / "a.txt", "x")  # tempfile.mkstemp would give 0600
+        with atomic_dir(tmp_path / "d") as tmp:
+            (tmp / "f").write_text("y")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o750
+
+
+def test_stale_temporaries_are_removed_and_a_lost_swap_restored(tmp_path):
+    from monst3r_jax.atomic import remove_stale_temporaries
+
+    out = tmp_path / "out"
+    dead = tmp_path / ".out.tmp-999999999-abcd1234"  # no such pid
+    legacy = tmp_path / ".out.tmp-k2j3h4"  # from before the pid was in the name
+    alive = tmp_path / f".out.tmp-{__import__('os').getppid()}-abcd1234"  # a live process's: kept
+    other = tmp_path / ".other.tmp-999999999-abcd1234"  # another output's: not ours to remove
+    for d in (dead, legacy, alive, other):
+        d.mkdir()
+        (d / "x").write_text("x")
+    old = tmp_path / ".out.old-999999999-abcd1234"  # killed between the two renames: the previous version
+    old.mkdir()
+    (old / "v.txt").write_text("previous")
+    assert sorted(p.name for p in remove_stale_temporaries(out)) == sorted([dead.name, legacy.name])
+    assert (out / "v.txt").read_text() == "previous" and alive.exists() and other.exists() and not old.exists()
+    with atomic_dir(out) as tmp:  # the next write removes stale ones too
+        (tmp / "v.txt").write_text("new")
+    assert (out / "v.txt").read_text() == "new"
+
+
+def test_output_writers_stop_before_the_temporary_folder_is_removed(tmp_path, monkeypatch):
+    """A failing writer: the others finish before atomic_dir removes the folder, so none re-creates it."""
+    import threading
+    import time
+
+    from monst3r_jax import outputs
+
+    started = threading.Event()
+
+    def slow(tmp):
+        started.set()
+        time.sleep(0.3)
+        atomic_write_text(tmp / "late.txt", "x")  # mkdir(parents=True) would re-create a removed tmp
+
+    def fail(tmp):
+        started.wait()
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_dir(tmp_path / "out") as tmp:
+            outputs._run_writers(tmp, (slow, fail))
+    time.sleep(0.4)
+    assert list(tmp_path.iterdir()) == []

@@ -165,7 +165,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> TrainCo
     try:
         loader.exec_module(mod)
     except (SyntaxError, UnicodeDecodeError) as e:
-        raise ValueError(f"{p} is not a Python config file ({type(e).__name__}: {e})") from None
+        raise ValueError(f"{p}: not a Python config file ({type(e).__name__}: {e})") from None
     except Exception as e:  # the config's own code failed: one line, not its traceback
         raise ValueError(f"{p}: running the config failed ({type(e).__name__}: {e})") from None
     if not hasattr(mod, "get_config"):

@@ -73,3 +73,28 @@ def test_single_frame_duplicated_and_modes_converted(tmp_path):
     PIL.Image.new("RGBA", (64, 48), color=(10, 20, 30, 0)).save(tmp_path / "a.png")
     fr = load_frames(tmp_path / "a.png", size=512)
     assert tuple(fr.images[0, 0, 0]) == (10, 20, 30)
+
+
+def test_bit_depths_and_channel_layouts(tmp_path):
+    """16-bit grayscale is scaled by 255/65535 (PIL's convert clips it white); 16-bit RGB, grayscale, RGBA
+    and palette images come out 8-bit RGB; float images are refused."""
+    from monst3r_jax.images import _open_image
+
+    ramp = np.linspace(0, 65535, 64 * 96).reshape(64, 96).astype(np.uint16)
+    PIL.Image.fromarray(ramp).save(tmp_path / "g16.png")
+    got = np.asarray(_open_image(tmp_path / "g16.png"))
+    assert got.shape == (64, 96, 3) and got.dtype == np.uint8
+    np.testing.assert_array_equal(got[..., 0], np.round(ramp / 257.0).astype(np.uint8))
+    import cv2
+
+    rgb16 = np.stack([ramp, ramp // 2, ramp // 4], -1)
+    cv2.imwrite(str(tmp_path / "c16.png"), rgb16[..., ::-1])
+    assert np.abs(np.asarray(_open_image(tmp_path / "c16.png")).astype(int) - (rgb16 >> 8)).max() <= 1
+    base = np.random.default_rng(0).integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    PIL.Image.fromarray(base[..., 0]).save(tmp_path / "l.png")
+    PIL.Image.fromarray(np.dstack([base, np.full((64, 96), 7, np.uint8)])).save(tmp_path / "rgba.png")
+    np.testing.assert_array_equal(np.asarray(_open_image(tmp_path / "l.png")), np.dstack([base[..., 0]] * 3))
+    np.testing.assert_array_equal(np.asarray(_open_image(tmp_path / "rgba.png")), base)  # alpha dropped
+    PIL.Image.fromarray(np.zeros((32, 32), np.float32)).save(tmp_path / "f.tiff")
+    with pytest.raises(InputError, match="floating-point images are not supported"):
+        _open_image(tmp_path / "f.tiff")
