@@ -20,7 +20,11 @@ def test_tree_scores_focals(init):
     pairs, fx, r = init
     np.testing.assert_allclose(r.scores, fx["edge_scores"], rtol=1e-6)
     np.testing.assert_array_equal(r.tree_edges, fx["mst_edges"])  # same tree, same processing order
-    np.testing.assert_allclose(r.focals, fx["mst_focals"], rtol=2e-6)  # stale-focal quirk included
+    # Weiszfeld focal = ratios of float32 means over 36864 pixels: against float64 the same focal is off by
+    # 2e-7 (pairwise sum) .. 1.9e-6 (8 running sums: AVX2) .. 1.8e-5 (one running sum), depending on how the
+    # CPU's code accumulates; ours and the fixture's (torch) each carry that error: rtol 2 x 1.8e-5 (an AMD
+    # AVX2 machine measured 7.9e-6)
+    np.testing.assert_allclose(r.focals, fx["mst_focals"], rtol=4e-5)  # stale-focal quirk included
     assert r.pnp_frames == [1, 5, 6]  # frames never first node of a tree edge
     assert str(fx["im_conf_md5"]) == __import__("hashlib").md5(image_confidence(pairs).tobytes()).hexdigest()
 
