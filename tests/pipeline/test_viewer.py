@@ -47,3 +47,20 @@ def test_viewer_serves_page(tmp_path):
         assert b"<html" in body.lower() or b"<!doctype" in body.lower()
     finally:
         server.stop()
+
+
+def test_viewer_announces_the_port_it_bound(tmp_path):
+    pytest.importorskip("viser")
+    from monst3r_jax.viewer import serve
+
+    out = write_output_folder(tmp_path / "o", _rec(), glb=False, colmap=False, report=False)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        urls = []
+        server = serve(out, port=port, block=False, on_ready=urls.append)
+        try:
+            assert urls == [f"http://127.0.0.1:{server.get_port()}"] and server.get_port() != port
+        finally:
+            server.stop()
