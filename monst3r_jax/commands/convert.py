@@ -28,10 +28,17 @@ def run(args) -> int:
 
     from monst3r_jax.atomic import refuse_non_empty
     from monst3r_jax.io.checkpoint import CheckpointError, load_model, save_model
+    from monst3r_jax.outputs import check_writable_parent, refuse_overlap
 
     out = Path(args.out)
     # fail before the (slow) conversion when the destination is taken
+    refuse_overlap(out, [("source", args.source)], flag="out")
+    check_writable_parent(out, flag="out")
     refuse_non_empty(out, args.overwrite, "checkpoint folder", "pass --overwrite", CheckpointError)
+    if args.overwrite and out.is_dir() and any(out.iterdir()) and \
+            sorted(p.name for p in out.iterdir()) != ["monst3r_config.json", "params"]:
+        raise CheckpointError(f"out {out} is not a converted checkpoint folder (monst3r_config.json + params/); "
+                              "--overwrite only replaces one of those")
     model, params = load_model(args.source, inference=not args.eval_mode)
     dest = save_model(out, model, params, overwrite=args.overwrite)
     n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))

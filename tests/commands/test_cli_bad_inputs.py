@@ -93,6 +93,10 @@ CASES = [  # (id, argv with {t} = the tmp folder, text the one-line error must h
      "--output {t}/davis is the --data folder"),
     ("eval missing data", ["eval", "--benchmark", "davis", "--data", "{t}/nodata", "--output", "{t}/ev"],
      "--data {t}/nodata: no such folder"),
+    ("convert into the source", ["convert", "{t}/notes", "{t}/notes", "--overwrite"],
+     "out {t}/notes is the source folder"),
+    ("convert over a foreign folder", ["convert", "{t}/p.npz", "{t}/notes", "--overwrite"],
+     "out {t}/notes is not a converted checkpoint folder"),
     ("view not an output", ["view", "{t}/notes"], "{t}/notes is not an output folder (no pred_traj.txt)"),
     ("demo bad size", ["demo", "--output", "{t}/d", "--height", "50"], "--height: expected a multiple of 16"),
 ]
