@@ -1,11 +1,14 @@
 """4D viewer for an output folder, built on viser (optional dependency: `pip install monst3r-jax[viewer]`).
 
-Shows a time slider over frames, the static points of all frames accumulated, the dynamic points
-of the current frame, camera frustums (the current one highlighted) and a confidence threshold
-slider (on the raw confidence, like the official viewer's threshold on log confidence).
+Shows a time slider over frames (and a play checkbox that steps it), the static points of all frames
+accumulated, the dynamic points of the current frame, camera frustums (the current one highlighted) and a
+confidence threshold slider (on the raw confidence, like the official viewer's threshold on log
+confidence). A new browser tab starts from a view fitted to the scene (`fitted_view`).
 """
 
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 
@@ -21,7 +24,7 @@ def _subsample(mask: np.ndarray, max_points: int, rng: np.random.Generator) -> n
 
 def build_scene(server, rec: Reconstruction, conf_threshold: float = 1.105, max_static_points: int = 300_000,
                 point_size: float = 0.004):
-    """Populate a `viser.ViserServer` with `rec`; returns the GUI handles (time, conf)."""
+    """Populate a `viser.ViserServer` with `rec`; returns the GUI handles (time, conf, play)."""
     from monst3r_jax.eval.trajectory import rotmat_to_quat_xyzw
 
     n, h, w = rec.depths.shape
@@ -57,7 +60,51 @@ def build_scene(server, rec: Reconstruction, conf_threshold: float = 1.105, max_
     gui_conf.on_update(lambda _: (redraw_static(), redraw_frame()))
     redraw_static()
     redraw_frame()
-    return gui_time, gui_conf
+    position, look_at, up = fitted_view(rec.c2w, world.reshape(-1, 3)[conf.reshape(-1) > conf_threshold])
+
+    def fit(client) -> None:
+        client.camera.position, client.camera.look_at, client.camera.up_direction = position, look_at, up
+
+    server.on_client_connect(fit)
+    gui_play = server.gui.add_checkbox("play", initial_value=False)
+    gui_fps = server.gui.add_slider("frames per second", min=1, max=30, step=1, initial_value=8)
+    threading.Thread(target=_player, args=(server, gui_play, gui_fps, gui_time, n), daemon=True).start()
+    return gui_time, gui_conf, gui_play
+
+
+def fitted_view(c2w: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(position, look_at, up) of a first view that shows the whole scene: behind and above frame 0's
+    camera, looking at the median of ``points`` (M, 3) (the cameras' centre when empty), up = camera 0's -y
+    (OpenCV cameras look along +z with y down)."""
+    c2w = np.asarray(c2w, np.float64)
+    pts = np.asarray(points, np.float64)
+    pts = pts[np.isfinite(pts).all(1)] if len(pts) else pts
+    centre = np.median(pts, 0) if len(pts) else c2w[:, :3, 3].mean(0)
+    spread = np.percentile(np.linalg.norm(pts - centre, axis=1), 90) if len(pts) else 1.0
+    cams = np.linalg.norm(c2w[:, :3, 3] - centre, axis=1).max()
+    dist = 1.5 * max(spread, cams, 1e-6)
+    fwd, up = c2w[0, :3, 2], -c2w[0, :3, 1]
+    position = centre - dist * fwd + 0.3 * dist * up
+    return position, centre, up
+
+
+def _server_alive(server) -> bool:
+    # viser has no public "stopped" flag: its server thread ends on stop() (no such attribute: assume alive)
+    thread = getattr(getattr(server, "_websock_server", None), "_server_thread", None)
+    return thread is None or thread.is_alive()
+
+
+def _player(server, play, fps, gui_time, n: int) -> None:
+    """Advance the frame slider while 'play' is checked; ends with the server."""
+    import time
+
+    while _server_alive(server):
+        time.sleep(1.0 / max(float(fps.value), 1.0))
+        try:
+            if play.value:
+                gui_time.value = (int(gui_time.value) + 1) % n
+        except Exception:  # noqa: BLE001 - the server is gone
+            return
 
 
 VIEWER_EXTRA = "the viewer needs viser: pip install 'monst3r-jax[viewer]'"

@@ -64,3 +64,35 @@ def test_viewer_announces_the_port_it_bound(tmp_path):
             assert urls == [f"http://127.0.0.1:{server.get_port()}"] and server.get_port() != port
         finally:
             server.stop()
+
+
+def test_play_steps_the_frame_slider():
+    viser = pytest.importorskip("viser")
+    from monst3r_jax.viewer import build_scene
+
+    server = viser.ViserServer(port=_free_port(), verbose=False)
+    try:
+        gui_time, _, gui_play = build_scene(server, _rec())
+        assert gui_time.value == 0
+        gui_play.value = True
+        for _ in range(100):
+            if gui_time.value != 0:
+                break
+            time.sleep(0.05)
+        assert gui_time.value != 0
+    finally:
+        server.stop()
+
+
+def test_fitted_view_sees_the_scene():
+    from monst3r_jax.viewer import fitted_view
+
+    c2w = np.tile(np.eye(4), (3, 1, 1))
+    c2w[:, 0, 3] = [0.0, 0.1, 0.2]
+    pts = np.random.default_rng(0).normal([0, 0, 5], 1.0, (1000, 3))  # in front of the cameras (+z)
+    pos, look, up = fitted_view(c2w, pts)
+    np.testing.assert_allclose(look, np.median(pts, 0))
+    assert pos[2] < 0 and pos[1] < 0  # behind camera 0 and above it (y is down)
+    np.testing.assert_allclose(up, [0, -1, 0])
+    inside = np.linalg.norm(pts - look, axis=1) < np.linalg.norm(pos - look)
+    assert inside.mean() > 0.95
