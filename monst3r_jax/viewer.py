@@ -98,8 +98,10 @@ def _player(server, play, fps, gui_time, n: int) -> None:
     """Advance the frame slider while 'play' is checked; ends with the server."""
     import time
 
-    while _server_alive(server):
+    while True:
         time.sleep(1.0 / max(float(fps.value), 1.0))
+        if not _server_alive(server):
+            return
         try:
             if play.value:
                 gui_time.value = (int(gui_time.value) + 1) % n
