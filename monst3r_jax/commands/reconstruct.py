@@ -90,6 +90,8 @@ def _check(args):
             raise UserError(f"--save-pairs {args.save_pairs} is inside --output (which is replaced as a whole)")
         if sp.is_dir():
             raise UserError(f"--save-pairs {args.save_pairs} is a folder; give a .npz file name")
+        if sp.exists() and not args.overwrite:
+            raise UserError(f"--save-pairs {args.save_pairs} exists (use --overwrite to replace it)")
         check_writable_parent(sp, "--save-pairs")
 
 

@@ -66,6 +66,7 @@ CASES = [  # (id, argv with {t} = the tmp folder, text the one-line error must h
     ("output is a file", R(out="{t}/afile"), "--output {t}/afile: {t}/afile is a file"),
     ("output parent is a file", R(out="{t}/afile/out"), "--output {t}/afile/out: {t}/afile is a file"),
     ("save-pairs inside output", R("--save-pairs", "{t}/out/p.npz"), "--save-pairs {t}/out/p.npz is inside --output"),
+    ("save-pairs exists", R("--save-pairs", "{t}/p.npz"), "--save-pairs {t}/p.npz exists (use --overwrite"),
     ("align window-size 1", ["align", "--pairs", "{t}/p.npz", "--output", "{t}/o", "--window-size", "1"],
      "--window-size: expected an integer >= 2"),
     ("align lr 0", ["align", "--pairs", "{t}/p.npz", "--output", "{t}/o", "--lr", "0"], "--lr: expected a number > 0"),
