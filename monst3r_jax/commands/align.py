@@ -83,8 +83,7 @@ def run(args) -> int:
     from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
-    from monst3r_jax.commands.common import Console, command_line, now
-    from monst3r_jax.commands.reconstruct import write_result
+    from monst3r_jax.commands.common import Console, command_line, now, write_result
     from monst3r_jax.health import check_reconstruction
     from monst3r_jax.outputs import Reconstruction
     from monst3r_jax.pipeline import output_masks

@@ -9,6 +9,7 @@ import datetime
 import json
 import shlex
 import sys
+import time
 
 
 def _number(kind, lo, strict: bool, what: str):
@@ -102,3 +103,30 @@ class Console:
             self._emit("done", output=str(path))
         else:
             print(f"wrote {path}", flush=True)
+
+
+def summary_fields(meta: dict) -> dict:
+    """rec.meta as the summary shows it: the stage times labelled honestly."""
+    out = {}
+    for k, v in meta.items():
+        if k in ("command", "warnings"):
+            continue
+        if k == "time flow (s)" and "time dynamic_masks (s)" in meta:
+            v = f"{v} (DIS flow runs beside the mask stage; this is the wait after it)"
+        out[k] = v
+    return out
+
+
+def write_result(args, con, rec, info: dict, warnings: list, t0: float) -> None:
+    """Warnings to the log, metadata + warnings into rec.meta (marker file, report), write, summary."""
+    from monst3r_jax.outputs import write_output_folder
+
+    for wmsg in warnings:
+        con.warn(wmsg)
+    rec.meta = {**info, **rec.meta, "warnings": list(warnings)}
+    t = time.perf_counter()
+    write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
+    rec.meta["time write (s)"] = f"{time.perf_counter() - t:.2f}"
+    rec.meta["total (s)"] = f"{time.perf_counter() - t0:.1f}"
+    con.summary("summary", summary_fields(rec.meta), warnings)
+    con.done(args.output)

@@ -99,7 +99,7 @@ def run(args) -> int:
     import pathlib
 
     from monst3r_jax.align.config import AlignConfig
-    from monst3r_jax.commands.common import Console, command_line, now
+    from monst3r_jax.commands.common import Console, command_line, now, write_result
     from monst3r_jax.health import check_reconstruction
     from monst3r_jax.images import load_frames
 
@@ -134,30 +134,3 @@ def run(args) -> int:
                                   "command": command_line(), "date": now(), "graph": graph},
                  check_reconstruction(rec, weights=args.weights), t0)
     return 0
-
-
-def summary_fields(meta: dict) -> dict:
-    """rec.meta as the summary shows it: the stage times labelled honestly."""
-    out = {}
-    for k, v in meta.items():
-        if k in ("command", "warnings"):
-            continue
-        if k == "time flow (s)" and "time dynamic_masks (s)" in meta:
-            v = f"{v} (DIS flow runs beside the mask stage; this is the wait after it)"
-        out[k] = v
-    return out
-
-
-def write_result(args, con, rec, info: dict, warnings: list, t0: float) -> None:
-    """Warnings to the log, metadata + warnings into rec.meta (marker file, report), write, summary."""
-    from monst3r_jax.outputs import write_output_folder
-
-    for wmsg in warnings:
-        con.warn(wmsg)
-    rec.meta = {**info, **rec.meta, "warnings": list(warnings)}
-    t = time.perf_counter()
-    write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
-    rec.meta["time write (s)"] = f"{time.perf_counter() - t:.2f}"
-    rec.meta["total (s)"] = f"{time.perf_counter() - t0:.1f}"
-    con.summary("summary", summary_fields(rec.meta), warnings)
-    con.done(args.output)
