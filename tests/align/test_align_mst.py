@@ -46,7 +46,9 @@ def test_poses_and_initial_params(init):
     p0 = fixture_state(fx, "state0")
     keep = list(range(8))
     np.testing.assert_allclose(r.params.pw_poses, p0.pw_poses, atol=2e-4)  # independent of PnP
-    np.testing.assert_allclose(r.params.focals, p0.focals, rtol=1e-6)
+    # 20 ln(mean focal): the focals' float32 summation-order error (<= 1.8e-5 relative, see above) becomes
+    # 1.8e-5 / ln(190) = 3.4e-6 relative here, ours and the fixture's: rtol 2 x 3.4e-6 -> 1e-5
+    np.testing.assert_allclose(r.params.focals, p0.focals, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(r.params.log_depth)[keep], np.asarray(p0.log_depth)[keep], atol=5e-4)
     np.testing.assert_allclose(np.asarray(r.params.poses)[keep], np.asarray(p0.poses)[keep], atol=1e-4)
 
