@@ -123,7 +123,6 @@ def run(args) -> int:
     con.start("reconstruct", {"frames": n, "size": f"{h}x{w}", "weights": args.weights, "graph": graph,
                               "pairs": n_pairs, "mode": cfg.mode, "device": f"{dev.platform} ({dev.device_kind})"})
     from monst3r_jax.io.checkpoint import load_model
-
     from monst3r_jax.sam2.refiner import refiner_or_none
 
     model, params = load_model(args.weights)
