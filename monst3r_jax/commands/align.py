@@ -67,14 +67,14 @@ def _check(args) -> None:
     from monst3r_jax.cli import UserError
     from monst3r_jax.outputs import check_output_folder
 
-    if not pathlib.Path(args.pairs).is_file():
-        raise UserError(f"--pairs {args.pairs}: no such file")
-    if args.prev_output is not None and not (pathlib.Path(args.prev_output) / "pred_traj.txt").is_file():
-        raise UserError(f"--prev-output {args.prev_output} is not an output folder (no pred_traj.txt)")
     if args.sam2_weights is not None and (args.window_wise or args.prev_output is not None):
         raise UserError("--sam2-weights is not available with --window-wise / --prev-output")
     if args.sam2_weights is not None and not pathlib.Path(args.sam2_weights).exists():
         raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
+    if not pathlib.Path(args.pairs).is_file():
+        raise UserError(f"--pairs {args.pairs}: no such file")
+    if args.prev_output is not None and not (pathlib.Path(args.prev_output) / "pred_traj.txt").is_file():
+        raise UserError(f"--prev-output {args.prev_output} is not an output folder (no pred_traj.txt)")
     check_output_folder(args.output, args.overwrite,
                         inputs=[("pairs file", args.pairs), ("--prev-output", args.prev_output)])
 
