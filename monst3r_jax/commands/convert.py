@@ -11,6 +11,9 @@ heads: the official evaluation/training network).
 
 from __future__ import annotations
 
+# the folder layouts --overwrite may replace: save_model's and save_flow_model's
+_CONVERTED_LAYOUTS = (["monst3r_config.json", "params"], ["flow_config.json", "variables"])
+
 
 def add_parser(sub):
     p = sub.add_parser("convert", help="convert a .pth / Hugging Face checkpoint to an orbax folder",
@@ -31,10 +34,17 @@ def run(args) -> int:
 
     from monst3r_jax.atomic import refuse_non_empty
     from monst3r_jax.io.checkpoint import CheckpointError, load_model, save_model
+    from monst3r_jax.outputs import check_writable_parent, refuse_overlap
 
     out = Path(args.out)
     # fail before the (slow) conversion when the destination is taken
+    refuse_overlap(out, [("source", args.source)], flag="out")
+    check_writable_parent(out, flag="out")
     refuse_non_empty(out, args.overwrite, "checkpoint folder", "pass --overwrite", CheckpointError)
+    if args.overwrite and out.is_dir() and any(out.iterdir()) and \
+            sorted(p.name for p in out.iterdir()) not in _CONVERTED_LAYOUTS:
+        raise CheckpointError(f"out {out} is not a converted checkpoint folder (monst3r_config.json + params/, or "
+                              "flow_config.json + variables/); --overwrite only replaces one of those")
     from monst3r_jax.flow.flow_load import is_flow_checkpoint
 
     if is_flow_checkpoint(args.source):
