@@ -1,32 +1,43 @@
-"""An on-disk cache of compiled executables for a few large jitted functions (`tuned_jit(..., persist=True)`).
+"""An on-disk store of compiled executables for a few large jitted functions (`tuned_jit(..., persist=True)`).
 
 Why: JAX's persistent compilation cache skips XLA's compile, but every new process still traces the Python
-function and lowers it to StableHLO before it can look the program up. For the alignment's largest
-programs that is most of their start-up cost on a warm machine: room_orbit (24 frames) traces and lowers
-the self-mask PairViewer program in ~1.1 s and the LM step in ~1.1 s (`jax.monitoring`, BENCHMARKS.md),
-in every process. Here the compiled executable itself is stored (``jax.experimental.serialize_executable``)
-and loaded back without tracing or lowering.
+function and lowers it to StableHLO before it can look the program up; for the alignment's largest programs
+(the LM step, the self-mask PairViewer) that is about a second each in every process
+(`python benchmarks/aot.py`). Here the compiled executable itself is stored
+(``jax.experimental.serialize_executable``) and loaded back without tracing or lowering.
 
 Key: the function's module and name, its static arguments (``repr``), the tree structure and the abstract
 values (shape, dtype, weak type) of its other arguments, plus a salt over everything else the program can
 depend on: the source of every module of this package, the jax/jaxlib/numpy versions, the backend and device
 kind, the compiler options, ``XLA_FLAGS`` and the JAX settings that change tracing (x64, matmul precision,
-dtype promotion, PRNG). Any change gives a new file, which replaces the files of the same call from before
-the change.
+dtype promotion, PRNG). A change of the salt gives a new file, which replaces the files of the same call
+written before it on the same machine.
 
-Active only while JAX's persistent cache is on (`jit.persistent_cache_enabled`; the CLI turns it on): the
+Machine: on the CPU a stored program is machine code for the CPU that compiled it (XLA:CPU targets the host's
+instruction set), and running code with instructions the CPU lacks kills the process (SIGILL, which no
+``except`` catches). The key therefore holds a fingerprint of the host CPU's feature flags (`machine_fingerprint`;
+the device kind elsewhere), in the file name and inside the file: a home folder shared by an AVX-512 and an
+AVX2 machine holds one file per machine, and a file from another machine is never loaded. Where the flags
+cannot be read the store is off on the CPU.
+
+Active only while JAX's persistent cache is on (`persistent_cache_enabled`; the CLI turns it on): the
 files go to ``<cache dir>/monst3r_exec``. Otherwise, and for calls it cannot key safely (traced arguments
 under ``jax.vmap``/``grad``, arrays on another device or sharded, static values without a stable ``repr``),
 the call is the plain jitted function; so is every call of a nested function or lambda (it may close over
 values no key sees): decorate module-level functions only. A program with a custom call other than LAPACK's
-(e.g. a Python callback, a pointer into one process) is compiled the usual way and not stored. The files are pickles
-holding machine code, trusted like JAX's own cache entries: they are written private to the user (mode 0600);
-do not point the cache at a folder others can write to. Loaded executables are kept per process until `clear_loaded`
+(e.g. a Python callback, a pointer into one process) is compiled the usual way and not stored.
+
+It relies on JAX internals (executable serialisation, LAPACK registration, a compile that bypasses JAX's
+cache) checked for the JAX versions in `SUPPORTED_JAX`. Under another version, or when any of it fails, the
+call is the plain jitted function and one warning per process says so. The files are pickles holding machine
+code, trusted like JAX's own cache entries: they are written private to the user (mode 0600); do not point
+the cache at a folder others can write to. Loaded executables are kept per process until `clear_loaded`
 (called by `jit.release_programs`). A file that fails to load is replaced by a fresh compilation.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import inspect
@@ -34,18 +45,50 @@ import os
 import pathlib
 import pickle
 import re
+import threading
+import warnings
 
 import jax
 
+from monst3r_jax.atomic import atomic_path
 from monst3r_jax.utils import release_memory
 
-_FORMAT = 1
+__all__ = ["SUPPORTED_JAX", "PersistentFunction", "clear_loaded", "machine_fingerprint", "persistent_cache_enabled"]
+
+SUPPORTED_JAX = ((0, 10),)  # (major, minor) of the jax releases whose internals this module was checked against
+_FORMAT = 2
 _LOADED: dict = {}  # (function id, key) -> jax.stages.Compiled
 _CONFIG_KEYS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
                 "jax_numpy_rank_promotion", "jax_default_prng_impl", "jax_threefry_partitionable")
 _ADDRESS = re.compile(r" at 0x[0-9a-f]+")
 _CUSTOM_CALL = re.compile(r'custom_call_target="([^"]+)"')  # in compiled HLO text
 _LOWERED_CUSTOM_CALL = re.compile(r"custom_call @([\w.$]+)")  # in StableHLO text
+_WARNED: list = []  # one fallback warning per process
+_LOCK = threading.Lock()  # guards _LOADED, the file writes and the one-time patch of JAX's compile entry
+_LOCAL = threading.local()  # .bypass: this thread's next compile skips JAX's persistent cache
+
+
+def persistent_cache_enabled() -> bool:
+    """Whether JAX's persistent compilation cache is on (a directory set and the cache enabled)."""
+    return bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
+
+
+def _fall_back(reason: str) -> None:
+    """Warn once per process that stored executables are not used (the calls still run, as plain jit)."""
+    with _LOCK:
+        if _WARNED:
+            return
+        _WARNED.append(reason)
+    warnings.warn(f"monst3r_jax.aot: compiled programs are not stored or loaded ({reason}); every new process "
+                  "traces and lowers them again", RuntimeWarning, stacklevel=3)
+
+
+def _jax_supported() -> bool:
+    try:
+        version = tuple(int(v) for v in jax.__version__.split(".")[:2])
+    except ValueError:
+        return False
+    return version in SUPPORTED_JAX
 
 
 def _storable(targets) -> bool:
@@ -67,7 +110,38 @@ def _register_custom_calls() -> None:
 
 def clear_loaded() -> None:
     """Forget the executables loaded in this process (their memory is freed once nothing else holds them)."""
-    _LOADED.clear()
+    with _LOCK:
+        _LOADED.clear()
+
+
+def _cpu_flags() -> str | None:
+    """The host CPU's feature flags (Linux ``/proc/cpuinfo``: x86 ``flags``, ARM ``Features``), sorted; None
+    where they cannot be read."""
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return None
+    for line in text.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip() in ("flags", "Features") and value.strip():
+            return " ".join(sorted(set(value.split())))
+    return None
+
+
+@functools.cache
+def machine_fingerprint(platform: str, device_kind: str) -> str | None:
+    """24 hex digits naming the machine code a program compiled here may contain: the CPU feature flags on
+    the CPU backend (None where they cannot be read: nothing is stored), the device kind on others."""
+    if platform == "cpu":
+        import platform as host
+
+        flags = _cpu_flags()
+        if flags is None:
+            return None
+        text = f"cpu\n{host.machine()}\n{flags}"
+    else:
+        text = f"{platform}\n{device_kind}"
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 @functools.lru_cache(maxsize=1)
@@ -106,21 +180,47 @@ def _aval(x, device):
     return (tuple(a.shape), str(a.dtype), bool(a.weak_type))
 
 
+def _patch_compile_entry() -> None:
+    """Route JAX's compile entry through `_compile_entry` once per process (idempotent, thread-safe)."""
+    from jax._src import compiler
+
+    with _LOCK:
+        if getattr(compiler.compile_or_get_cached, "_monst3r_bypass", False):
+            return
+        original = compiler.compile_or_get_cached
+        sig = inspect.signature(original)
+        needed = {"backend", "computation", "compile_options", "host_callbacks", "executable_devices"}
+        if not needed <= set(sig.parameters):
+            raise RuntimeError(f"jax._src.compiler.compile_or_get_cached{sig} is not the expected signature")
+
+        def entry(*args, **kwargs):
+            if not getattr(_LOCAL, "bypass", False):
+                return original(*args, **kwargs)
+            a = sig.bind(*args, **kwargs).arguments
+            return compiler.backend_compile_and_load(a["backend"], a["computation"], a["executable_devices"],
+                                                     a["compile_options"], a["host_callbacks"])
+
+        entry._monst3r_bypass = True
+        compiler.compile_or_get_cached = entry
+
+
+@contextlib.contextmanager
+def _bypass_cache():
+    _LOCAL.bypass = True
+    try:
+        yield
+    finally:
+        _LOCAL.bypass = False
+
+
 def _fresh_compile(lowered):
     """Compile without JAX's persistent cache: an executable that was itself loaded from that cache serialises
     without its machine code on XLA:CPU (loading it fails with "Function ... not found"), so a stored program
-    must come from a real compilation. The cache is switched off for this one compilation (its on/off state is
-    memoised, hence the resets) and on again after it."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    was = jax.config.jax_enable_compilation_cache
-    cc.reset_cache()
-    jax.config.update("jax_enable_compilation_cache", False)
-    try:
+    must come from a real compilation. Only this thread's compile skips the cache (`_patch_compile_entry`);
+    JAX's global setting is never changed, so a compile in another thread (a flow backend) is unaffected."""
+    _patch_compile_entry()
+    with _bypass_cache():
         return lowered.compile()
-    finally:
-        jax.config.update("jax_enable_compilation_cache", was)
-        cc.reset_cache()
 
 
 class PersistentFunction:
@@ -144,14 +244,16 @@ class PersistentFunction:
         return self._make_jit().lower(*args, **kwargs)
 
     def __call__(self, *args, **kwargs):
-        from monst3r_jax.jit import persistent_cache_enabled
-
         found = None
         if self._keyable and persistent_cache_enabled():
-            try:
-                found = self._find(args, kwargs)
-            except Exception:  # the store itself failed (e.g. another JAX version's API): the plain jit path,
-                found = None  # which also raises a genuine error of the function with its usual message
+            if not _jax_supported():
+                _fall_back(f"jax {jax.__version__} is not one of the checked versions {SUPPORTED_JAX}")
+            else:
+                try:
+                    found = self._find(args, kwargs)
+                except Exception as e:  # the store itself failed (e.g. moved JAX internals): the plain jit
+                    _fall_back(f"{type(e).__name__}: {e}")  # path, which also raises a genuine error of the
+                    found = None  # function with its usual message
         if found is None:
             return self._make_jit()(*args, **kwargs)
         compiled, dynamic = found
@@ -173,32 +275,40 @@ class PersistentFunction:
         except TypeError:  # an unhashable static value: jax.jit rejects it with its own message
             return None
         if compiled is None:
-            compiled = self._load_or_compile(bound.arguments, statics, tree, avals)
+            fingerprint = machine_fingerprint(device.platform, getattr(device, "device_kind", ""))
+            if fingerprint is None:
+                _fall_back("the CPU's feature flags cannot be read (/proc/cpuinfo)")
+                return None
+            compiled = self._load_or_compile(bound.arguments, statics, tree, avals, fingerprint)
             if compiled is None:
                 return None
-            _LOADED[key] = compiled
+            with _LOCK:
+                _LOADED[key] = compiled
         return compiled, dynamic
 
-    def _load_or_compile(self, arguments, statics, tree, avals):
-        from jax.experimental.serialize_executable import deserialize_and_load, serialize
-
-        from monst3r_jax.atomic import atomic_path
-
+    def _path(self, statics, tree, avals, fingerprint) -> pathlib.Path | None:
         static_repr = repr(statics)
         if _ADDRESS.search(static_repr):  # e.g. a function or object without a value repr: no stable key
             return None
         call = "\n".join([self._name, static_repr, str(tree), repr(avals)])
         h_call = hashlib.sha256(call.encode()).hexdigest()[:24]
         h_salt = hashlib.sha256(_salt(self._options()).encode()).hexdigest()[:24]
+        # one file per call signature and machine: the salt part changes with the package source / jax version,
+        # and the older files of the same call and machine go when a new one is written (nothing reads them)
         folder = pathlib.Path(jax.config.jax_compilation_cache_dir) / "monst3r_exec"
-        # one file per call signature: the salt part changes with the package source / jax version, and the
-        # older files of the same call are removed when a new one is written (nothing could read them again)
-        path = folder / f"{self._fun.__name__}-{h_call}-{h_salt}.jexec"
+        return folder / f"{self._fun.__name__}-{h_call}-{fingerprint}-{h_salt}.jexec"
+
+    def _load_or_compile(self, arguments, statics, tree, avals, fingerprint):
+        from jax.experimental.serialize_executable import deserialize_and_load, serialize
+
+        path = self._path(statics, tree, avals, fingerprint)
+        if path is None:
+            return None
         if path.exists():
             try:
                 with open(path, "rb") as fh:
-                    fmt, in_tree, out_tree, payload = pickle.load(fh)
-                if fmt == _FORMAT:
+                    fmt, written_on, in_tree, out_tree, payload = pickle.load(fh)
+                if fmt == _FORMAT and written_on == fingerprint:  # never another machine's code (a copied file)
                     _register_custom_calls()
                     loaded = deserialize_and_load(payload, in_tree, out_tree)
                     # loading links the kernels on XLA's worker threads, whose malloc arenas keep the freed
@@ -215,12 +325,14 @@ class PersistentFunction:
             return compiled
         try:
             payload, in_tree, out_tree = serialize(compiled)
-            with atomic_path(path) as tmp:
+            with _LOCK, atomic_path(path) as tmp:
                 with open(tmp, "wb") as fh:
-                    pickle.dump((_FORMAT, in_tree, out_tree, payload), fh, protocol=pickle.HIGHEST_PROTOCOL)
-            for old in folder.glob(f"{self._fun.__name__}-{h_call}-*.jexec"):
+                    pickle.dump((_FORMAT, fingerprint, in_tree, out_tree, payload), fh,
+                                protocol=pickle.HIGHEST_PROTOCOL)
+            stem = path.name.rsplit("-", 1)[0]
+            for old in path.parent.glob(f"{stem}-*.jexec"):
                 if old != path:
                     old.unlink(missing_ok=True)
-        except Exception:  # read-only or full folder, a backend that cannot serialise: run, just not stored
-            pass
+        except Exception as e:  # read-only or full folder, a backend that cannot serialise: run, not stored
+            _fall_back(f"{path.parent} cannot hold {path.name}: {type(e).__name__}: {e}")
         return compiled

@@ -23,6 +23,12 @@ import os
 import jax
 import jax.numpy as jnp
 
+from monst3r_jax.aot import PersistentFunction, clear_loaded, persistent_cache_enabled
+from monst3r_jax.utils import release_memory
+
+__all__ = ["CPU_OPTIONS", "OPTION_SETS", "compiler_options", "enable_compilation_cache", "materialize", "option_sets",
+           "persistent_cache_enabled", "release_programs", "tuned_jit"]
+
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_xnnpack": False}
 
 # Named XLA:CPU option sets for side-by-side benchmarks (``--xla default,tuned,...`` in benchmarks/).
@@ -69,9 +75,6 @@ def release_programs() -> None:
     internals; where they differ (another JAX version) this is ``jax.clear_caches()``.
     ``AlignConfig.release_programs=False`` keeps everything, e.g. when the caller's own jitted functions
     must stay warm."""
-    from monst3r_jax.aot import clear_loaded
-    from monst3r_jax.utils import release_memory
-
     clear_loaded()
     try:
         from jax._src import pjit, util
@@ -122,8 +125,6 @@ def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, persist: bool 
     if persist:
         if "static_argnums" in jit_kwargs:
             raise ValueError("tuned_jit(persist=True) keys static arguments by name: use static_argnames")
-        from monst3r_jax.aot import PersistentFunction
-
         names = jit_kwargs.get("static_argnames", ())
         return PersistentFunction(fun, get, (names,) if isinstance(names, str) else names, options)
 
@@ -133,11 +134,6 @@ def tuned_jit(fun=None, *, extra_cpu_options: dict | None = None, persist: bool 
 
     wrapped.lower = lambda *a, **k: get().lower(*a, **k)
     return wrapped
-
-
-def persistent_cache_enabled() -> bool:
-    """Whether JAX's persistent compilation cache is on (a directory set and the cache enabled)."""
-    return bool(jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache)
 
 
 def enable_compilation_cache(path: str | None = None) -> str | None:

@@ -13,12 +13,27 @@ import numpy as np
 # A function with a static argument, a pytree argument and a LAPACK Cholesky (a custom call that a fresh
 # process must register before it can run a loaded program). TRACES counts Python traces of its body.
 _SCRIPT = r"""
-import json, sys
+import json, sys, warnings
 from typing import NamedTuple
 import jax, jax.numpy as jnp, numpy as np
+from jax._src import compiler
+import monst3r_jax.aot as aot
 from monst3r_jax.jit import enable_compilation_cache, tuned_jit
+warnings.simplefilter("always")
+CAUGHT = warnings.catch_warnings(record=True)
+WARNED = CAUGHT.__enter__()
 enable_compilation_cache(sys.argv[1])
 TRACES = []
+FLAGS = []  # JAX's global cache setting whenever XLA compiles: never switched off by the store
+_compile = compiler.backend_compile_and_load
+def spy(*a, **k):
+    FLAGS.append(jax.config.jax_enable_compilation_cache)
+    return _compile(*a, **k)
+compiler.backend_compile_and_load = spy
+if sys.argv[3] == "foreign":  # files written on a machine with other CPU features
+    aot.machine_fingerprint = lambda platform, kind: "f" * 24
+if sys.argv[3] == "oldjax":  # a JAX release whose internals were not checked
+    aot.SUPPORTED_JAX = ((0, 1),)
 
 class Pair(NamedTuple):
     a: jax.Array
@@ -51,15 +66,17 @@ if sys.argv[3] == "vmap":  # traced arguments: the plain jit path
 if sys.argv[3] == "callback":
     extra["cb"] = np.asarray(cb(jnp.arange(3.0))).tolist()
 if sys.argv[3] == "broken":  # the store fails (e.g. another JAX version's API): the plain jit result
-    import monst3r_jax.aot as aot
     def fail(lowered):
         raise RuntimeError("no serialisation here")
     aot._fresh_compile = fail
     extra["broken"] = np.asarray(f(Pair(a, jnp.arange(3.0)), 0.5, k=5)["chol"]).tolist()
 if sys.argv[3] == "nested":
     extra["nested"] = [float(make(c)(jnp.float32(1.0))) for c in (2.0, 3.0)]
+if sys.argv[3] == "oldjax":
+    f(Pair(a, jnp.arange(3.0)), 0.5, k=7)
+ours = [str(w.message) for w in WARNED if "monst3r_jax.aot" in str(w.message)]
 print(json.dumps({"traces": len(TRACES), "chol": np.asarray(out["chol"]).tolist(),
-                  "s": np.asarray(out["s"]).tolist(), **extra}))
+                  "s": np.asarray(out["s"]).tolist(), "warnings": ours, "flags": FLAGS, **extra}))
 """
 
 
@@ -85,6 +102,7 @@ def test_a_stored_executable_loads_in_a_new_process_without_tracing(tmp_path):
     cache = tmp_path / "xla"
     first = _run(cache)
     assert first["traces"] == 1 and len(_files(cache)) == 1
+    assert first["warnings"] == [] and first["flags"] and all(first["flags"])
     second = _run(cache)  # a new process: loaded from the file, the Python function is never traced
     assert second["traces"] == 0
     chol, s = _reference(2)
@@ -124,6 +142,7 @@ def test_traced_arguments_callbacks_and_closures_take_the_plain_jit_path(tmp_pat
     assert out["cb"] == [0.0, 2.0, 4.0]
     out = _run(cache, mode="broken")
     np.testing.assert_allclose(out["broken"], _reference(5)[0], rtol=0, atol=1e-5)
+    assert len(out["warnings"]) == 1 and "no serialisation here" in out["warnings"][0]
     for _ in range(2):  # twice: a stored closure would give the first constant to both
         assert _run(cache, mode="nested")["nested"] == [2.0, 3.0]
     # only f's program is stored: the vmapped call is traced under jax.vmap, a program with a Python
@@ -145,3 +164,45 @@ def test_release_programs_forgets_the_loaded_executables():
     aot._LOADED["probe"] = object()
     release_programs()
     assert "probe" not in aot._LOADED
+
+
+def test_a_file_written_under_another_cpu_fingerprint_is_never_loaded(tmp_path):
+    cache = tmp_path / "xla"
+    assert _run(cache, mode="foreign")["traces"] == 1  # the other machine's file
+    (foreign,) = _files(cache)
+    out = _run(cache)  # this machine: its own program, compiled here and stored beside the other's
+    assert out["traces"] == 1 and len(_files(cache)) == 2 and foreign in _files(cache)
+    np.testing.assert_allclose(out["chol"], _reference(2)[0], rtol=0, atol=1e-5)
+    assert _run(cache)["traces"] == 0
+    # a foreign file under this machine's name (copied or renamed) is refused by the fingerprint inside it
+    folder = cache / "monst3r_exec"
+    (own,) = [n for n in _files(cache) if n != foreign]
+    (folder / foreign).replace(folder / own)
+    assert _run(cache)["traces"] == 1
+    assert _run(cache)["traces"] == 0  # rewritten with this machine's fingerprint
+
+
+def test_machine_fingerprint_reads_the_cpu_flags():
+    from monst3r_jax import aot
+
+    flags = aot._cpu_flags()
+    if flags is None:  # not Linux: the store is off on the CPU
+        assert aot.machine_fingerprint("cpu", "cpu") is None
+        return
+    fp = aot.machine_fingerprint("cpu", "cpu")
+    assert len(fp) == 24 and fp != aot.machine_fingerprint("gpu", "NVIDIA H100")
+    assert aot.machine_fingerprint("gpu", "NVIDIA H100") != aot.machine_fingerprint("gpu", "NVIDIA H200")
+
+
+def test_the_supported_jax_versions_are_pinned_and_others_fall_back_with_one_warning(tmp_path):
+    import jax
+
+    from monst3r_jax import aot
+
+    # the internals this store uses were checked on these releases; a new one must be checked and added
+    assert aot.SUPPORTED_JAX == ((0, 10),)
+    assert tuple(int(v) for v in jax.__version__.split(".")[:2]) in aot.SUPPORTED_JAX
+    out = _run(tmp_path / "xla", mode="oldjax")  # two calls, plain jit, one warning
+    assert out["traces"] == 2 and len(out["warnings"]) == 1 and "not one of the checked versions" in out["warnings"][0]
+    np.testing.assert_allclose(out["chol"], _reference(2)[0], rtol=0, atol=1e-5)
+    assert _files(tmp_path / "xla") == []
