@@ -35,7 +35,7 @@ import numpy as np
 import PIL.Image
 
 from monst3r_jax.atomic import atomic_dir, refuse_non_empty, remove_stale_temporaries
-from monst3r_jax.eval.trajectory import read_intrinsics, read_tum, rotmat_to_quat_xyzw, write_intrinsics, write_tum
+from monst3r_jax.io.trajectory_files import read_intrinsics, read_tum, rotmat_to_quat_xyzw, write_intrinsics, write_tum
 
 
 @dataclasses.dataclass

@@ -12,6 +12,7 @@ import threading
 
 import numpy as np
 
+from monst3r_jax.io.trajectory_files import rotmat_to_quat_xyzw
 from monst3r_jax.outputs import Reconstruction, read_output_folder
 
 
@@ -25,8 +26,6 @@ def _subsample(mask: np.ndarray, max_points: int, rng: np.random.Generator) -> n
 def build_scene(server, rec: Reconstruction, conf_threshold: float = 1.105, max_static_points: int = 300_000,
                 point_size: float = 0.004):
     """Populate a `viser.ViserServer` with `rec`; returns the GUI handles (time, conf, play)."""
-    from monst3r_jax.eval.trajectory import rotmat_to_quat_xyzw
-
     n, h, w = rec.depths.shape
     world = rec.world_points().reshape(n, h * w, 3).astype(np.float32)
     colors = rec.images.reshape(n, h * w, 3)

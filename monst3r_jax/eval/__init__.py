@@ -1,9 +1,10 @@
-"""Evaluation: depth and pose metrics (official protocols), trajectory files, benchmark readers, tables."""
+"""Evaluation: depth and pose metrics (official protocols), benchmark readers, tables; the TUM / intrinsics file
+functions of `monst3r_jax.io.trajectory_files` are re-exported here."""
 
 from monst3r_jax.eval.depth import aggregate_depth_metrics, depth_metrics
 from monst3r_jax.eval.pose import DegenerateAlignmentWarning, pose_metrics, umeyama_sim3
 from monst3r_jax.eval.table import benchmark_table, write_table
-from monst3r_jax.eval.trajectory import (
+from monst3r_jax.io.trajectory_files import (
     c2w_to_tum_rows,
     read_intrinsics,
     read_tum,

@@ -31,7 +31,7 @@ import numpy as np
 
 from monst3r_jax.eval import gt_io
 from monst3r_jax.eval.pose import associate_timestamps
-from monst3r_jax.eval.trajectory import read_tum_rows, tum_rows_to_c2w
+from monst3r_jax.io.trajectory_files import read_tum_rows, tum_rows_to_c2w
 
 SINTEL_POSE_SEQS = ("alley_2", "ambush_4", "ambush_5", "ambush_6", "cave_2", "cave_4", "market_2",
                     "market_5", "market_6", "shaman_3", "sleeping_1", "sleeping_2", "temple_2", "temple_3")

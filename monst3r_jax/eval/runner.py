@@ -20,7 +20,7 @@ import numpy as np
 from monst3r_jax.atomic import atomic_path, atomic_write_text
 from monst3r_jax.eval.depth import depth_metrics
 from monst3r_jax.eval.pose import pose_metrics
-from monst3r_jax.eval.trajectory import read_tum
+from monst3r_jax.io.trajectory_files import read_tum
 
 METRICS_FILE = "metrics.json"
 # the synthetic bench's depth protocols (bench README §4): s&s (lad2) and median scale, capped at 70 m

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from monst3r_jax.cli import main
 from monst3r_jax.eval.depth import lower_median
 from monst3r_jax.eval.table import PAPER_MONST3R, benchmark_table
-from monst3r_jax.eval.trajectory import write_tum
+from monst3r_jax.io.trajectory_files import write_tum
 
 SCENE = "room_orbit"
 K, THETA, E = 7, 2.0, 0.1  # perturbed frame, its rotation error (deg), depth error above the median

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from monst3r_jax.cli import main
 from monst3r_jax.eval.runner import ERROR_LOG, format_error_log, read_error_log
-from monst3r_jax.eval.trajectory import write_tum
+from monst3r_jax.io.trajectory_files import write_tum
 
 KEYS = ("ate", "rpe_trans", "rpe_rot")
 

@@ -9,7 +9,7 @@ from conftest import shared_path
 from scipy.spatial.transform import Rotation
 
 from monst3r_jax.eval.pose import DegenerateAlignmentWarning, associate_timestamps, pose_metrics, umeyama_sim3
-from monst3r_jax.eval.trajectory import tum_rows_to_c2w
+from monst3r_jax.io.trajectory_files import tum_rows_to_c2w
 
 
 def _poses(R, t):

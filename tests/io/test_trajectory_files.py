@@ -5,7 +5,7 @@ import pytest
 from conftest import shared_path
 from scipy.spatial.transform import Rotation
 
-from monst3r_jax.eval.trajectory import (
+from monst3r_jax.io.trajectory_files import (
     c2w_to_tum_rows,
     format_tum,
     read_intrinsics,
@@ -93,7 +93,7 @@ def test_reader_errors(tmp_path):
 def test_numpy_quaternions_match_scipy_including_half_turns():
     from scipy.spatial.transform import Rotation
 
-    from monst3r_jax.eval.trajectory import quat_xyzw_to_rotmat, rotmat_to_quat_xyzw
+    from monst3r_jax.io.trajectory_files import quat_xyzw_to_rotmat, rotmat_to_quat_xyzw
 
     rots = Rotation.random(500, random_state=3)
     # the branches other than "1 + trace largest": half turns about the axes and near them, and the identity
