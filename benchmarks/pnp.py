@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from monst3r_jax.geometry.pnp import pnp_ransac
+from monst3r_jax.geometry.pnp import PnPOptions, pnp_ransac
 from monst3r_jax.jit import OPTION_SETS, compiler_options
 
 
@@ -141,9 +141,10 @@ def jax_solver(pts, msk, focal, iters, chunk, compiler_options=None, **kwargs):
     yy, xx = np.mgrid[:H, :W]
     pix = jnp.asarray(np.stack([xx, yy], -1).reshape(-1, 2), jnp.float32)
     pp = jnp.array([W / 2, H / 2], jnp.float32)
+    options = PnPOptions(num_hypotheses=iters, **kwargs)
 
     def solve(p, m, f, keys):
-        fn = lambda p1, m1, f1, k1: pnp_ransac(p1, pix, m1, f1, pp, k1, num_hypotheses=iters, **kwargs)
+        fn = lambda p1, m1, f1, k1: pnp_ransac(p1, pix, m1, f1, pp, k1, options)
         r = jax.vmap(fn)(p, m, f, keys)
         return r.c2w, r.success
 
@@ -183,7 +184,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="pair selection seed (another seed = a held-out set)")
     ap.add_argument("--chunk", type=int, default=20, help="pairs per jitted vmapped call")
     ap.add_argument("--repeats", type=int, default=3, help="timing = best of this many runs (both methods)")
-    ap.add_argument("--kw", default="{}", help="extra pnp_ransac keyword arguments as a Python dict literal")
+    ap.add_argument("--kw", default="{}", help="PnPOptions fields (pnp_ransac's settings) as a Python dict literal")
     ap.add_argument("--xla", default=None, metavar="SETS",
                     help="XLA:CPU option sets (monst3r_jax.jit.OPTION_SETS) to compare side by side, e.g. "
                          "'default,tuned' (default: the package's choice, monst3r_jax.jit.compiler_options)")

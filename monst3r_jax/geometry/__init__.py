@@ -16,7 +16,14 @@ from monst3r_jax.geometry.camera import (
 )
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
-from monst3r_jax.geometry.pnp import DEFAULT_PNP_HYPOTHESES, PnPResult, fast_pnp, focal_candidates, pnp_ransac
+from monst3r_jax.geometry.pnp import (
+    DEFAULT_PNP_HYPOTHESES,
+    PnPOptions,
+    PnPResult,
+    fast_pnp,
+    focal_candidates,
+    pnp_ransac,
+)
 from monst3r_jax.geometry.procrustes import rigid_points_registration
 from monst3r_jax.geometry.robust import masked_smooth_l1, masked_smooth_l1_parts
 from monst3r_jax.geometry.rotation import (
@@ -55,6 +62,7 @@ __all__ = [
     "ego_flow",
     "masked_smooth_l1",
     "masked_smooth_l1_parts",
+    "PnPOptions",
     "PnPResult",
     "pnp_ransac",
     "fast_pnp",

@@ -34,6 +34,7 @@ import numpy as np
 
 from monst3r_jax.geometry.camera import intrinsics_matrix, pose_inverse, transform_points
 from monst3r_jax.geometry.focal import estimate_focal_knowing_depth
+from monst3r_jax.geometry.pnp import PnPOptions, fast_pnp
 from monst3r_jax.jit import tuned_jit
 
 __all__ = ["PairViewerResult", "pair_viewer", "pair_viewer_focals_scores", "cv2_pnp", "jax_pnp"]
@@ -106,18 +107,15 @@ def cv2_pnp(pts3d, mask, focal, pp, iterations: int = 100, reproj_error: float =
         return np.eye(4, dtype=np.float32), False
 
 
-def jax_pnp(pts3d, mask, focal, pp, key=None, **kwargs):
-    """Pure-JAX PnP (H4's :func:`monst3r_jax.geometry.pnp.fast_pnp`) with the PairViewer contract."""
-    from monst3r_jax.geometry.pnp import fast_pnp
-
-    _, c2w, ok = fast_pnp(pts3d, focal, mask, pp=pp, key=key, **kwargs)
+def jax_pnp(pts3d, mask, focal, pp, key=None, options=None):
+    """Pure-JAX PnP (:func:`monst3r_jax.geometry.pnp.fast_pnp`, ``options`` a ``PnPOptions`` or None for the
+    defaults) with the PairViewer contract."""
+    _, c2w, ok = fast_pnp(pts3d, focal, mask, pp=pp, key=key, options=options or PnPOptions())
     return c2w, ok
 
 
 def _jax_pnp_vmapped(pts, masks, focals, pp):
     """The pure-JAX PnP over a batch (B, H, W, 3), (B, H, W), (B,) with one principal point (2,)."""
-    from monst3r_jax.geometry.pnp import fast_pnp
-
     def one(p, m, f):
         _, c2w, ok = fast_pnp(p, f, m, pp=pp, key=jax.random.key(0))
         return c2w, ok
@@ -125,7 +123,7 @@ def _jax_pnp_vmapped(pts, masks, focals, pp):
     return jax.vmap(one)(pts, masks, focals)
 
 
-# XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (BENCHMARKS.md, "XLA:CPU compiler options")
+# XLA:CPU without YNN/XNNPACK: 1.1-1.5x faster RANSAC (`python benchmarks/pnp.py --xla default,tuned`)
 _jax_pnp_batched = tuned_jit(_jax_pnp_vmapped)
 
 
@@ -148,7 +146,7 @@ def pair_viewer(pred1_pts, pred1_conf, pred2_pts, pred2_conf, pnp="jax", min_con
     p1, c1, p2, c2 = _check(pred1_pts, pred1_conf, pred2_pts, pred2_conf)
     if isinstance(pnp, str) and pnp == "jax" and not isinstance(p1, jax.core.Tracer):
         # one compiled program instead of ~20 eager ops (each traced and dispatched per call, and compiled
-        # again in every new process): room_orbit's self masks call this 12 times
+        # again in every new process); the self masks call this once per chunk of pairs
         return _pair_viewer_jit(p1, c1, p2, c2, min_conf_thr=float(min_conf_thr))
     batch = p1.shape[:-4]
     H, W = p1.shape[-3:-1]

@@ -19,10 +19,10 @@ Algorithm (fixed shapes throughout):
    ``optimistix.least_squares``) on the pixel reprojection error (or on SQPnP's object-space error, the
    cost cv2 refits its inliers with), re-scoring after each round; a round is kept unless it lost more
    than half of the inliers (a diverged fit). The final inlier set and count are computed on all points.
-   Defaults chosen on all 1160 bench pairs at 144x256 and 288x512 (BENCHMARKS.md, PnP section): 1024
-   refit points were as accurate as 2048 or 4096 for a third less time; 3 rounds of 2 steps (one more
-   re-selection of the inliers than 2 of 3) had the lower 288x512 rotation p90; the object cost had
-   3-6 % larger translation errors.
+   The defaults (`PnPOptions`) were chosen on every bench pair at 144x256 and 288x512
+   (`python benchmarks/pnp.py --pairs 0 --repeats 1 [--upsample 2] --kw "{...}"`): 1024 refit points were
+   as accurate as 2048 or 4096 for a third less time; 3 rounds of 2 steps had the lower 288x512 rotation p90;
+   the object cost had 3-6 % larger translation errors.
 
 Mapping to OpenCV: one cv2 RANSAC iteration = one minimal-model hypothesis (as we read OpenCV's
 solvepnp.cpp: EPnP on 5 points for the SQPNP flag), followed by an SQPnP refit on all final inliers;
@@ -33,6 +33,7 @@ early when its confidence (0.99) is reached; we always run the fixed count.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -41,24 +42,55 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.geometry.pnp_p3p import p3p
-from monst3r_jax.geometry.pnp_refine import (
-    count_inliers,
-    inlier_mask,
-    mask_index,
-    refine_inliers_gn,
-    refine_pose,
-    refine_pose_gn,
-    sample_masked,
-    select_ranked,
-)
+from monst3r_jax.geometry.pnp_refine import count_inliers, inlier_mask, refine_inliers
+from monst3r_jax.geometry.pnp_sample import distinct_ranks, mask_index, sample_masked, select_ranked
+from monst3r_jax.jit import compiler_options
 
-__all__ = ["PnPResult", "pnp_ransac", "fast_pnp", "jitted_fast_pnp", "focal_candidates", "DEFAULT_PNP_HYPOTHESES"]
+__all__ = ["DEFAULT_PNP_HYPOTHESES", "PnPOptions", "PnPResult", "fast_pnp", "focal_candidates", "jitted_fast_pnp",
+           "pnp_ransac"]
 
 DEFAULT_PNP_HYPOTHESES = 128
 MIN_PNP_POINTS = 4
 _PREEMPT_KEEP = 16  # hypotheses that survive the first (ns / 8 points) scoring round
 _PREEMPT_MIN_POINTS = 32  # no preemption when ns / 8 would be fewer points than this
 _HI = jax.lax.Precision.HIGHEST  # full fp32 on GPU/TPU as well
+
+
+@dataclasses.dataclass(frozen=True)
+class PnPOptions:
+    """The static settings of :func:`pnp_ransac` (frozen, hashable: one jit key).
+
+    num_hypotheses: fixed RANSAC hypothesis count. threshold: inlier reprojection threshold in pixels
+    (cv2's reprojectionError). refine: LM refinement of the best hypothesis on its inliers.
+    score_points / refine_points: caps on the points used to rank hypotheses / in each LM fit.
+    refine_rounds / refine_steps: LM rounds (each followed by re-scoring) and (max) LM steps per round.
+    refine_solver: "gn" (fixed-step analytic LM, fast) or "optimistix" (``optimistix.least_squares``
+    Gauss-Newton on the same residual; slower on the CPU). refine_cost: "pixel" (reprojection error) or
+    "object" (SQPnP's object-space error, what cv2 refits its inliers on). refine_min_keep: a refinement round
+    is kept when it keeps at least this fraction of the inliers (1.0 = never lose one; the default only
+    rejects diverged fits). min_inliers: success requires at least this many inliers (and >= 4 valid points).
+    """
+
+    num_hypotheses: int = DEFAULT_PNP_HYPOTHESES
+    threshold: float = 5.0
+    refine: bool = True
+    score_points: int = 1024
+    refine_points: int = 1024
+    refine_rounds: int = 3
+    refine_steps: int = 2
+    refine_solver: str = "gn"
+    refine_cost: str = "pixel"
+    refine_min_keep: float = 0.5
+    min_inliers: int = MIN_PNP_POINTS
+
+    def __post_init__(self):
+        if self.refine_solver not in ("gn", "optimistix"):
+            raise ValueError(f"PnPOptions: refine_solver must be 'gn' or 'optimistix', got {self.refine_solver!r}")
+        if self.refine_cost not in ("pixel", "object"):
+            raise ValueError(f"PnPOptions: refine_cost must be 'pixel' or 'object', got {self.refine_cost!r}")
+        for name in ("num_hypotheses", "score_points", "refine_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PnPOptions: {name} must be >= 1, got {getattr(self, name)}")
 
 
 class PnPResult(NamedTuple):
@@ -77,19 +109,17 @@ class PnPResult(NamedTuple):
     success: jax.Array
 
 
-def _distinct_ranks(key, n, k: int, shape):
-    """(shape + (k,)) int32 distinct ranks in [0, n) (requires n >= k; garbage but in range otherwise)."""
-    keys = jax.random.split(key, k)
-    out = []
-    for i in range(k):
-        r = jax.random.randint(keys[i], shape, 0, jnp.maximum(n - i, 1))
-        # shift past the already chosen ranks in increasing order -> uniform over the remaining ranks
-        if out:
-            prev = jnp.sort(jnp.stack(out, axis=-1), axis=-1)
-            for j in range(i):
-                r = r + (r >= prev[..., j])
-        out.append(r)
-    return jnp.minimum(jnp.stack(out, axis=-1), jnp.maximum(n - 1, 0))
+class _Sample(NamedTuple):
+    """The normalised point sample of one problem: xs (3, S) centred unit-RMS points, ms (2, S) normalised
+    image coordinates, vs (S,) bool; ns: how many of them rank the hypotheses (static); mu (3,), sig ():
+    the normalisation."""
+
+    xs: jax.Array
+    ms: jax.Array
+    vs: jax.Array
+    ns: int
+    mu: jax.Array
+    sig: jax.Array
 
 
 def _pose4(R, t):
@@ -108,25 +138,68 @@ def _check_inputs(points, pixels, mask):
         raise ValueError(f"pnp_ransac: mask must be (P,) = ({P},), got {tuple(mask.shape)}")
 
 
-def pnp_ransac(
-    points,
-    pixels,
-    mask,
-    focal,
-    pp,
-    key,
-    num_hypotheses: int = DEFAULT_PNP_HYPOTHESES,
-    threshold: float = 5.0,
-    refine: bool = True,
-    score_points: int = 1024,
-    refine_points: int = 1024,
-    refine_rounds: int = 3,
-    refine_steps: int = 2,
-    refine_solver: str = "gn",
-    refine_cost: str = "pixel",
-    refine_min_keep: float = 0.5,
-    min_inliers: int = MIN_PNP_POINTS,
-) -> PnPResult:
+def _sample(points, pixels, valid, vindex, pp, fs, key, opts: PnPOptions) -> _Sample:
+    """One sample of valid points for the normalisation, the hypothesis ranking (its first score_points) and
+    the refinement (all of it); only the final inlier count touches every point again. Structure-of-arrays
+    (3, S) / (2, S): contiguous rows are much faster on the CPU (see pnp_refine)."""
+    P = points.shape[0]
+    n_sample = max(opts.score_points, opts.refine_points if opts.refine else 0)
+    if P > n_sample:
+        sidx = sample_masked(key, valid, (n_sample,), vindex)
+        Xs, Us, vs = points[sidx].T, pixels[sidx].T, valid[sidx]
+        ns = opts.score_points
+    else:  # small problem: use every point for both
+        Xs, Us, vs = points.T, pixels.T, valid
+        ns = P
+    Xs, Us = jnp.where(vs, Xs, 0.0), jnp.where(vs, Us, 0.0)
+    # normalisation (float32 conditioning): centred, unit RMS radius; undone on the translation at the end
+    nv = jnp.maximum(jnp.sum(vs), 1).astype(points.dtype)
+    mu = jnp.sum(Xs, 1) / nv
+    xs = jnp.where(vs, Xs - mu[:, None], 0.0)
+    sig = jnp.sqrt(jnp.sum(xs * xs) / nv)
+    sig = jnp.where(sig > 0, sig, 1.0)
+    return _Sample(xs / sig, (Us - pp[:, None]) / fs, vs, ns, mu, sig)
+
+
+def _hypotheses(points, pixels, vindex, pp, fs, smp: _Sample, key, num: int):
+    """``num`` P3P poses from 4 distinct valid points each, the 4th picking the root: R (N, 3, 3), t (N, 3)
+    in the normalised frame, ok (N,) bool."""
+    ranks = distinct_ranks(key, vindex.count, 4, (num,))  # (N, 4)
+    idx = select_ranked(vindex, ranks)
+    xs4 = (points[idx] - smp.mu) / smp.sig  # (N, 4, 3)
+    ms4 = (pixels[idx] - pp) / fs  # (N, 4, 2)
+    ok4 = jnp.all(jnp.isfinite(xs4), (-2, -1)) & jnp.all(jnp.isfinite(ms4), (-2, -1))
+    xs4, ms4 = jnp.where(ok4[:, None, None], xs4, 0.0), jnp.where(ok4[:, None, None], ms4, 0.0)
+    bear = jnp.concatenate([ms4, jnp.ones_like(ms4[..., :1])], -1)
+    bear = bear / jnp.linalg.norm(bear, axis=-1, keepdims=True)
+    # one Newton polish suffices for a hypothesis (the refit follows); 3 cost 25% more P3P time, same accuracy
+    Rs, ts, oks = p3p(bear[:, :3], xs4[:, :3], newton_steps=1)  # (N, 4, 3, 3), (N, 4, 3), (N, 4)
+    # the 4th point picks the root (smallest reprojection error, in front of the camera)
+    c4 = jnp.einsum("nsij,nj->nsi", Rs, xs4[:, 3], precision=_HI) + ts  # (N, 4, 3)
+    z4 = c4[..., 2]
+    e4 = jnp.sum((c4[..., :2] - z4[..., None] * ms4[:, None, 3]) ** 2, -1) / jnp.maximum(z4, 1e-12) ** 2
+    e4 = jnp.where(oks & ok4[:, None] & (z4 > 0) & jnp.isfinite(e4), e4, jnp.inf)
+    slot = jnp.argmin(e4, axis=-1)
+    R_h = jnp.take_along_axis(Rs, slot[:, None, None, None], 1)[:, 0]
+    t_h = jnp.take_along_axis(ts, slot[:, None, None], 1)[:, 0]
+    return R_h, t_h, jnp.isfinite(jnp.min(e4, -1))
+
+
+def _best(R_h, t_h, ok_h, smp: _Sample, thr):
+    """The hypothesis with most inliers on the ranking points -> (index (), its score ()). With more than
+    _PREEMPT_KEEP hypotheses, preemptive (Nister 2005): all on the first ns / 8 points, the best _PREEMPT_KEEP
+    of those on all ns, so scoring stops growing with the count (same accuracy on the bench pairs)."""
+    xs, ms, vs, ns = smp.xs, smp.ms, smp.vs, smp.ns
+    if R_h.shape[0] > _PREEMPT_KEEP and ns >= 8 * _PREEMPT_MIN_POINTS:
+        s1 = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns // 8], ms[:, :ns // 8], vs[:ns // 8], thr), -1)
+        top = jax.lax.top_k(s1, _PREEMPT_KEEP)[1]
+        s2 = jnp.where(ok_h[top], count_inliers(R_h[top], t_h[top], xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
+        return top[jnp.argmax(s2)], jnp.max(s2)
+    scores = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
+    return jnp.argmax(scores), jnp.max(scores)
+
+
+def pnp_ransac(points, pixels, mask, focal, pp, key, options: PnPOptions = PnPOptions()) -> PnPResult:
     """Robust pose of a pinhole camera from 3D-2D correspondences (one problem; use jax.vmap for batches).
 
     Args:
@@ -136,33 +209,18 @@ def pnp_ransac(
       focal: scalar focal length in pixels (square pixels).
       pp: (2,) principal point (cx, cy).
       key: jax PRNG key for the hypotheses.
-      num_hypotheses: fixed RANSAC hypothesis count (static).
-      threshold: inlier reprojection threshold in pixels (cv2's reprojectionError).
-      refine: LM refinement of the best hypothesis on its inliers (static).
-      score_points / refine_points: static caps on the points used to rank hypotheses / in each LM fit.
-      refine_rounds / refine_steps: LM rounds (each followed by re-scoring) and (max) LM steps per round.
-      refine_solver: "gn" (fixed-step analytic LM, default, fast) or "optimistix"
-        (``optimistix.least_squares`` Gauss-Newton on the same residual; slower on CPU).
-      refine_cost: "pixel" (reprojection error, default) or "object" (SQPnP's object-space error, what cv2
-        refits on its inliers). See the module docstring for the measurements.
-      refine_min_keep: a refinement round is kept when it keeps at least this fraction of the inliers
-        (static float). 1.0 = never lose an inlier (the former rule: it rejected good refits that dropped
-        a few near-threshold points); the default 0.5 only rejects diverged fits.
-      min_inliers: success requires at least this many inliers (and >= 4 valid points).
+      options: :class:`PnPOptions` (static; see the module docstring for the measurements behind them).
     Returns:
       :class:`PnPResult` (w2c and c2w, identity when success is False; never NaN).
     """
+    if not isinstance(options, PnPOptions):
+        raise TypeError(f"pnp_ransac: options must be a PnPOptions, got {type(options).__name__}")
     points = jnp.asarray(points)
     dtype = points.dtype if jnp.issubdtype(points.dtype, jnp.floating) else jnp.float32
     points = points.astype(dtype)
     pixels = jnp.asarray(pixels).astype(dtype)
     mask = jnp.asarray(mask).astype(bool)
     _check_inputs(points, pixels, mask)
-    if refine_solver not in ("gn", "optimistix"):
-        raise ValueError(f"pnp_ransac: refine_solver must be 'gn' or 'optimistix', got {refine_solver!r}")
-    if refine_cost not in ("pixel", "object"):
-        raise ValueError(f"pnp_ransac: refine_cost must be 'pixel' or 'object', got {refine_cost!r}")
-    P = points.shape[0]
     focal = jnp.asarray(focal, dtype)
     pp = jnp.broadcast_to(jnp.asarray(pp, dtype), (2,))
 
@@ -173,104 +231,29 @@ def pnp_ransac(
     vindex = mask_index(valid)
     n_valid = vindex.count
     fs = jnp.where(n_valid > 0, focal, 1.0)
-    thr = jnp.asarray(threshold, dtype) / fs
+    thr = jnp.asarray(options.threshold, dtype) / fs
     k_hyp, k_score = jax.random.split(key)
-
-    # One sample of valid points serves the normalisation, the hypothesis ranking (its first score_points)
-    # and the refinement (all of it); only the final inlier count touches every point again. The sample is
-    # structure-of-arrays (3, S) / (2, S): contiguous rows are much faster on CPU (see pnp_refine).
-    n_sample = max(score_points, refine_points if refine else 0)
-    if P > n_sample:
-        sidx = sample_masked(k_score, valid, (n_sample,), vindex)
-        Xs, Us, vs = points[sidx].T, pixels[sidx].T, valid[sidx]
-        ns = score_points
-    else:  # small problem: use every point for both
-        Xs, Us, vs = points.T, pixels.T, valid
-        ns = P
-    Xs, Us = jnp.where(vs, Xs, 0.0), jnp.where(vs, Us, 0.0)
-    # normalisation (float32 conditioning): centred, unit RMS radius; undone on the translation at the end
-    nv = jnp.maximum(jnp.sum(vs), 1).astype(dtype)
-    mu = jnp.sum(Xs, 1) / nv
-    xs = jnp.where(vs, Xs - mu[:, None], 0.0)
-    sig = jnp.sqrt(jnp.sum(xs * xs) / nv)
-    sig = jnp.where(sig > 0, sig, 1.0)
-    xs = xs / sig  # (3, S)
-    ms = (Us - pp[:, None]) / fs  # (2, S)
-
-    # hypotheses: 4 distinct valid points each
-    ranks = _distinct_ranks(k_hyp, n_valid, 4, (num_hypotheses,))  # (N, 4)
-    idx = select_ranked(vindex, ranks)
-    xs4 = (points[idx] - mu) / sig  # (N, 4, 3)
-    ms4 = (pixels[idx] - pp) / fs  # (N, 4, 2)
-    ok4 = jnp.all(jnp.isfinite(xs4), (-2, -1)) & jnp.all(jnp.isfinite(ms4), (-2, -1))
-    xs4, ms4 = jnp.where(ok4[:, None, None], xs4, 0.0), jnp.where(ok4[:, None, None], ms4, 0.0)
-    bear = jnp.concatenate([ms4, jnp.ones_like(ms4[..., :1])], -1)
-    bear = bear / jnp.linalg.norm(bear, axis=-1, keepdims=True)
-    # one Newton polish suffices for a hypothesis (the refit follows); 3 cost 25% more P3P time, same accuracy
-    Rs, ts, oks = p3p(bear[:, :3], xs4[:, :3], newton_steps=1)  # (N, 4, 3, 3), (N, 4, 3), (N, 4)
-
-    # the 4th point picks the root (smallest reprojection error, in front of the camera)
-    c4 = jnp.einsum("nsij,nj->nsi", Rs, xs4[:, 3], precision=_HI) + ts  # (N, 4, 3)
-    z4 = c4[..., 2]
-    e4 = jnp.sum((c4[..., :2] - z4[..., None] * ms4[:, None, 3]) ** 2, -1) / jnp.maximum(z4, 1e-12) ** 2
-    e4 = jnp.where(oks & ok4[:, None] & (z4 > 0) & jnp.isfinite(e4), e4, jnp.inf)
-    slot = jnp.argmin(e4, axis=-1)
-    R_h = jnp.take_along_axis(Rs, slot[:, None, None, None], 1)[:, 0]
-    t_h = jnp.take_along_axis(ts, slot[:, None, None], 1)[:, 0]
-    ok_h = jnp.isfinite(jnp.min(e4, -1))
-
-    if num_hypotheses > _PREEMPT_KEEP and ns >= 8 * _PREEMPT_MIN_POINTS:
-        # preemptive scoring (Nister 2005): every hypothesis on the first ns/8 sample points, the best
-        # _PREEMPT_KEEP of those on all ns: scoring stops growing with the count (same accuracy, 1160 bench pairs)
-        s1 = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns // 8], ms[:, :ns // 8], vs[:ns // 8], thr), -1)
-        top = jax.lax.top_k(s1, _PREEMPT_KEEP)[1]
-        s2 = jnp.where(ok_h[top], count_inliers(R_h[top], t_h[top], xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
-        best, best_score = top[jnp.argmax(s2)], jnp.max(s2)
-    else:
-        scores = jnp.where(ok_h, count_inliers(R_h, t_h, xs[:, :ns], ms[:, :ns], vs[:ns], thr), -1)
-        best, best_score = jnp.argmax(scores), jnp.max(scores)
+    smp = _sample(points, pixels, valid, vindex, pp, fs, k_score, options)
+    R_h, t_h, ok_h = _hypotheses(points, pixels, vindex, pp, fs, smp, k_hyp, options.num_hypotheses)
+    best, best_score = _best(R_h, t_h, ok_h, smp, thr)
     R, t = R_h[best], t_h[best]
-
-    if refine and refine_solver == "gn" and refine_cost == "pixel":  # default: fused passes, same arithmetic
-        R, t, _, _ = refine_inliers_gn(R, t, xs, ms, vs, thr, fs, rounds=refine_rounds, steps=refine_steps,
-                                       min_keep=refine_min_keep)
-    elif refine:
-        w = inlier_mask(R, t, xs, ms, vs, thr)
-        cnt = jnp.sum(w, dtype=jnp.int32)
-        for _ in range(refine_rounds):
-            if refine_solver == "gn":
-                R2, t2, ok2 = refine_pose_gn(R, t, xs, ms, w.astype(dtype), fs, steps=refine_steps,
-                                             cost=refine_cost)
-            else:
-                R2, t2, ok2 = refine_pose(R, t, xs, ms, w.astype(dtype), fs, max_steps=2 * refine_steps,
-                                          cost=refine_cost)
-            w2 = inlier_mask(R2, t2, xs, ms, vs, thr)
-            cnt2 = jnp.sum(w2, dtype=jnp.int32)
-            # keep the refit unless it diverged (cv2 keeps its inlier refit unconditionally). Requiring
-            # cnt2 >= cnt (refine_min_keep=1, the former rule) rejected refits that only dropped a few
-            # near-threshold points, leaving the raw P3P pose: +1-2% rotation error vs cv2 on the bench
-            take = ok2 & (cnt >= 6) & (cnt2 >= refine_min_keep * cnt)
-            R, t = jnp.where(take, R2, R), jnp.where(take, t2, t)
-            w, cnt = jnp.where(take, w2, w), jnp.where(take, cnt2, cnt)
+    if options.refine:
+        R, t, _, _ = refine_inliers(R, t, smp.xs, smp.ms, smp.vs, thr, fs, solver=options.refine_solver,
+                                    cost=options.refine_cost, rounds=options.refine_rounds,
+                                    steps=options.refine_steps, min_keep=options.refine_min_keep)
 
     # back to world units: c = R (x - mu) / sig + t  (up to the camera-frame scale sig) -> t_w = sig t - R mu
-    t_world = sig * t - jnp.matmul(R, mu, precision=_HI)
+    t_world = smp.sig * t - jnp.matmul(R, smp.mu, precision=_HI)
     # final inliers on all points, column views of the (P, 3) / (P, 2) inputs (XLA fuses them into one loop)
     cols = (points[:, 0], points[:, 1], points[:, 2])
     inl = inlier_mask(R, t_world, cols, ((pixels[:, 0] - pp[0]) / fs, (pixels[:, 1] - pp[1]) / fs), valid, thr)
     cnt = jnp.sum(inl, dtype=jnp.int32)
-    success = (n_valid >= MIN_PNP_POINTS) & (cnt >= min_inliers) & (best_score >= 0)
+    success = (n_valid >= MIN_PNP_POINTS) & (cnt >= options.min_inliers) & (best_score >= 0)
     success = success & jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t_world))
-    eye = jnp.eye(3, dtype=dtype)
-    R = jnp.where(success, R, eye)
+    R = jnp.where(success, R, jnp.eye(3, dtype=dtype))
     t_world = jnp.where(success, t_world, 0.0)
-    return PnPResult(
-        w2c=_pose4(R, t_world),
-        c2w=_pose4(R.T, -jnp.matmul(R.T, t_world, precision=_HI)),
-        num_inliers=jnp.where(success, cnt, 0),
-        inliers=inl & success,
-        success=success,
-    )
+    return PnPResult(w2c=_pose4(R, t_world), c2w=_pose4(R.T, -jnp.matmul(R.T, t_world, precision=_HI)),
+                     num_inliers=jnp.where(success, cnt, 0), inliers=inl & success, success=success)
 
 
 def focal_candidates(H: int, W: int, num: int = 21) -> np.ndarray:
@@ -279,16 +262,7 @@ def focal_candidates(H: int, W: int, num: int = 21) -> np.ndarray:
     return np.geomspace(S / 2, 3 * S, num)
 
 
-def fast_pnp(
-    pts3d,
-    focal,
-    mask,
-    pp=None,
-    key=None,
-    niter: int = DEFAULT_PNP_HYPOTHESES,
-    threshold: float = 5.0,
-    **kwargs,
-):
+def fast_pnp(pts3d, focal, mask, pp=None, key=None, options: PnPOptions = PnPOptions()):
     """Official ``fast_pnp`` semantics in JAX: pose (and optionally focal) of the camera seeing ``pts3d``.
 
     Args:
@@ -298,12 +272,12 @@ def fast_pnp(
       mask: (H, W) bool (the official code uses conf > 3).
       pp: (2,) principal point, default (W/2, H/2) (dust3r grid convention, integer pixel centres).
       key: PRNG key (default ``jax.random.key(0)``; the same samples are used for every focal).
-      niter: our hypothesis count (one P3P+1 sample each; see the module docstring for the mapping to cv2
+      options: :class:`PnPOptions` for :func:`pnp_ransac`. Its ``num_hypotheses`` is our count for the
+        official ``niter`` (one P3P+1 sample each; see the module docstring for the mapping to cv2
         iterations). The official 10 cv2 iterations only work because the pointmaps have few outliers; on
-        the bench pairs (benchmarks/pnp.py) 10 and 100 give the same accuracy as cv2 with the same count,
-        and the cost barely depends on it, so the default (128) keeps a margin for harder inputs
-        (P(outlier-free 4-point sample) = 0.24 at 30% outliers -> failure chance 1e-15).
-      kwargs: forwarded to :func:`pnp_ransac`.
+        the bench pairs (`python benchmarks/pnp.py --iters 10,100`) 10 and 100 give the same accuracy as cv2
+        with the same count, and the cost barely depends on it, so the default (128) keeps a margin for
+        harder inputs (P(outlier-free 4-point sample) = 0.24 at 30% outliers -> failure chance 1e-15).
     Returns:
       (focal (), c2w (4, 4), success ()): identity c2w when unsuccessful (the official code returns None).
     """
@@ -323,7 +297,7 @@ def fast_pnp(
     msk = mask.reshape(-1)
 
     def run(f):
-        return pnp_ransac(pts, pixels, msk, f, pp, key, num_hypotheses=niter, threshold=threshold, **kwargs)
+        return pnp_ransac(pts, pixels, msk, f, pp, key, options)
 
     if focal is None:
         cands = jnp.asarray(focal_candidates(H, W), dtype)
@@ -340,8 +314,6 @@ def jitted_fast_pnp(search_focal: bool = False, batched: bool = False):
     (``monst3r_jax.jit.compiler_options``: 1.1-1.5x faster RANSAC); op-by-op dispatch would cost more than
     the solve. Call as ``fn(pts3d, mask, key)`` (``search_focal``) or ``fn(pts3d, mask, key, focal)``;
     ``batched``: vmapped over the leading axis of pts3d, mask and key (one focal for all)."""
-    from monst3r_jax.jit import compiler_options
-
     if search_focal:
         fn, axes = (lambda p, m, k: fast_pnp(p, None, m, key=k)), (0, 0, 0)
     else:

@@ -1,29 +1,27 @@
 """Pose refinement on inliers and reprojection scoring for PnP.
 
-Two refiners share one residual definition (pixel reprojection error, y = (rotvec update, translation));
-:func:`refine_pose_gn` can minimise SQPnP's object-space error instead (``cost='object'``):
-* :func:`refine_pose_gn` (default): a fixed number of damped Gauss-Newton (Levenberg-Marquardt) steps
-  with the analytic 2x6 Jacobian per point and 6x6 normal equations. Fixed trip count, no while loop:
-  cheap under vmap (measured ~0.25 ms per step for 4k points on a loaded 2-core CPU).
-* :func:`refine_inliers_gn`: pnp_ransac's default loop (refine_pose_gn rounds on the current inliers, each
-  followed by their re-selection) with one fused pass per pose for the normal equations, the cost and the
-  inlier mask (:func:`_pixel_system`), the 6x6 solve and the rotation update as fused elementwise code.
-* :func:`refine_pose` : ``optimistix.least_squares`` with Gauss-Newton + normal-equation Cholesky on the
-  same residual function ``_residuals(y, args)``. Same optimum, but ~1.7 ms per step on CPU for 8k
-  points (materialised Jacobian in a while loop; the default QR / LM variants were 5-10x slower still),
-  i.e. slower than the whole cv2 call, hence not the default.
+Two costs, each with one normal-equation system: the pixel reprojection error (:func:`pixel_system`) and
+SQPnP's object-space error (:func:`object_system`, what cv2 refits its inliers with). Refiners:
+* :func:`refine_pose_gn`: a fixed number of damped Gauss-Newton (Levenberg-Marquardt) steps with the
+  analytic Jacobian and 6x6 normal equations (:func:`_damped_steps`; no while loop: cheap under vmap).
+* :func:`refine_inliers_gn`: pnp_ransac's default (pixel cost, rounds of refine_pose_gn steps on the current
+  inliers, each followed by their re-selection) with one fused pass per pose for the normal equations, the
+  cost and the inlier mask (:func:`pixel_system` with ``valid``).
+* :func:`refine_pose`: ``optimistix.least_squares`` with Gauss-Newton + normal-equation Cholesky on the same
+  residual function ``_residuals(y, args)``. Same optimum; a materialised Jacobian in a while loop, several
+  times slower on the CPU (`python benchmarks/pnp.py --kw "{'refine_solver': 'optimistix'}"`).
+Every refiner's rounds (refit on the inliers, re-selection, the keep rule) are :func:`refine_rounds`;
+:func:`refine_inliers` picks the refiner.
 
 Coordinates: world points are pre-normalised by the caller (centred, unit RMS radius), image points are
 normalised image coordinates ``m = (pixel - pp) / f``; the pose is world-to-camera ``c = R x + t``.
 Reprojection errors are reported in pixels (``f * |c_xy / c_z - m|``).
 
 Layout: points are **structure-of-arrays**, x (3, P) and m (2, P): elementwise work on (P, 3) arrays
-(minor dimension 3) was measured 10-50x slower on CPU than on contiguous (P,) rows.
+(minor dimension 3) is 10-50x slower on the CPU than on contiguous (P,) rows.
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,8 +29,8 @@ import numpy as np
 
 from monst3r_jax.geometry.rotation import rodrigues_coefficients, rotvec_to_rotmat, skew
 
-__all__ = ["MaskIndex", "count_inliers", "inlier_mask", "mask_index", "refine_inliers_gn", "refine_pose",
-           "refine_pose_gn", "sample_masked", "select_ranked"]
+__all__ = ["count_inliers", "inlier_mask", "object_system", "pixel_system", "refine_inliers", "refine_inliers_gn",
+           "refine_pose", "refine_pose_gn", "refine_rounds"]
 
 _MIN_DEPTH = 1e-6
 _HI = jax.lax.Precision.HIGHEST  # full fp32 on GPU/TPU as well
@@ -66,64 +64,6 @@ def count_inliers(R, t, x, m, valid, thr_norm):
     return jnp.sum(inlier_mask(R, t, x, m, valid, thr_norm), axis=-1, dtype=jnp.int32)
 
 
-class MaskIndex(NamedTuple):
-    """Two-level running count of a (P,) bool mask, for finding its k-th True entry (:func:`select_ranked`).
-
-    A full (P,) cumsum is the slowest op of PnP on XLA:CPU (a reduce-window: ~0.14 ms for 37k pixels);
-    32-pixel words packed as bits + a cumsum over the words + a 5-step popcount search per query are exact
-    and ~10x cheaper for the ~1k queries PnP makes.
-    """
-
-    words: jax.Array  # (nw,) uint32, bit i of word w = mask[32 w + i] (padded with False)
-    cum: jax.Array  # (nw,) int32 inclusive running count of True entries per word
-    size: int  # P
-
-    @property
-    def count(self):
-        return self.cum[-1]
-
-
-def mask_index(mask) -> MaskIndex:
-    P = mask.shape[0]
-    nw = -(-P // 32)
-    bits = jnp.pad(mask, (0, nw * 32 - P)).reshape(nw, 32).astype(jnp.uint32)
-    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=1, dtype=jnp.uint32)  # distinct bits: sum = or
-    return MaskIndex(words, jnp.cumsum(jax.lax.population_count(words).astype(jnp.int32)), P)
-
-
-def select_ranked(index: MaskIndex, ranks):
-    """Position of the (rank + 1)-th True entry of the mask for each of ``ranks`` (any shape, int32, 0-based).
-
-    Same result as ``searchsorted(cumsum(mask), ranks + 1)``; ranks >= the count give an in-range garbage
-    index (callers gate on the count)."""
-    nw = index.cum.shape[0]
-    # unrolled binary search: the default "scan" method is an XLA while loop (per-iteration dispatch on CPU)
-    wi = jnp.searchsorted(index.cum, ranks + 1, side="left", method="scan_unrolled")
-    wi = jnp.clip(wi, 0, nw - 1)
-    k = ranks - jnp.where(wi > 0, index.cum[wi - 1], 0)  # rank within the word
-    word = index.words[wi]
-    pos = jnp.zeros_like(wi)
-    for width in (16, 8, 4, 2, 1):  # binary search for the bit: skip the low half when it holds <= k bits
-        low = jax.lax.population_count((word >> pos.astype(jnp.uint32)) & jnp.uint32((1 << width) - 1))
-        low = low.astype(jnp.int32)
-        skip = k >= low
-        k = jnp.where(skip, k - low, k)
-        pos = jnp.where(skip, pos + width, pos)
-    return jnp.clip(wi * 32 + pos, 0, index.size - 1).astype(jnp.int32)
-
-
-def sample_masked(key, weights_mask, shape, index: MaskIndex | None = None):
-    """Indices drawn uniformly (with replacement) among the True entries of ``weights_mask`` (P,).
-
-    Inverse-CDF sampling on the running count (pass ``index`` = :func:`mask_index` of the mask to reuse
-    it), so the shape is static and it vmaps. With no True entry the indices are in range but meaningless
-    (callers gate on the count).
-    """
-    index = mask_index(weights_mask) if index is None else index
-    r = jax.random.randint(key, shape, 0, jnp.maximum(index.count, 1))
-    return select_ranked(index, r)
-
-
 def _residuals(y, args):
     """Weighted pixel reprojection residuals (2, K); y = (rotvec update (3), translation (3))."""
     R0, x, m, w, f = args
@@ -149,8 +89,7 @@ def refine_pose(R0, t0, x, m, w, f, max_steps: int = 10, cost: str = "pixel"):
     The rotation is parameterised as exp([omega]) R0 (a local update, no singularity), the translation
     directly. Returns (R, t, ok); ok is False when the solver produced non-finite values.
     """
-    if cost not in ("pixel", "object"):
-        raise ValueError(f"refine_pose: cost must be 'pixel' or 'object', got {cost!r}")
+    _check_cost(cost, "refine_pose")
     # imported here: optimistix + lineax + equinox take ~0.3 s to import, and the default refiner does not use them
     import lineax as lx
     import optimistix as optx
@@ -165,7 +104,8 @@ def refine_pose(R0, t0, x, m, w, f, max_steps: int = 10, cost: str = "pixel"):
     return jnp.where(ok, R, R0), jnp.where(ok, y[3:], t0), ok
 
 
-def _cost(R, t, x, m, w, f):
+def pixel_cost(R, t, x, m, w, f):
+    """f^2 sum w |c_xy / c_z - m|^2 at the pose (a point behind the camera divides by _MIN_DEPTH)."""
     c0, c1, z = _transform(R, t, x)
     zs = jnp.where(z > _MIN_DEPTH, z, _MIN_DEPTH)
     return f * f * jnp.sum(w * ((c0 / zs - m[0]) ** 2 + (c1 / zs - m[1]) ** 2))
@@ -180,21 +120,15 @@ def _row_sums(rows):
     return jnp.concatenate([jnp.sum(jnp.stack(rows[i:i + 7], -2), -1) for i in range(0, len(rows), 7)], -1)
 
 
-def _normal_equations(R, t, x, m, w, f):
-    """Gauss-Newton H (6, 6) and g (6,) of the residuals at the pose (rotation update on the left).
+def pixel_system(R, t, x, m, w, f, valid=None, thr_norm=None):
+    """The pixel cost's Gauss-Newton system in one fused pass over the points: H (6, 6), g (6,) (rotation
+    update on the left) and :func:`pixel_cost` at the pose with weights ``w`` (K,), or, when ``valid`` and
+    ``thr_norm`` are given, with the inlier mask of the pose (:func:`inlier_mask`; ``w`` unused).
+    Returns (H, g, cost, mask (K,) bool or None, count () or None).
 
     Per point, with q = R x, c = q + t, s = f / c_z, p = c_xy / c_z: the residual rows are
     r_u = f (p_u - m_u), r_v = f (p_v - m_v); d r_u / d(omega, t) = (q x a_u, a_u) with a_u = s (1, 0, -p_u)
-    and d r_v = (q x a_v, a_v) with a_v = s (0, 1, -p_v)  (since d c / d omega = -[q]_x).
-    """
-    H, g, _, _, _ = _pixel_system(R, t, x, m, w, f)
-    return H, g
-
-
-def _pixel_system(R, t, x, m, w, f, valid=None, thr_norm=None):
-    """One fused pass over the points: normal equations (see :func:`_normal_equations`) and :func:`_cost`
-    at the pose with weights ``w``, or, when ``valid`` and ``thr_norm`` are given, with the inlier mask of
-    the pose (:func:`inlier_mask`; ``w`` unused). Returns (H, g, cost, mask (K,) bool or None, count ())."""
+    and d r_v = (q x a_v, a_v) with a_v = s (0, 1, -p_v)  (since d c / d omega = -[q]_x)."""
     q0, q1, q2 = _transform(R, jnp.zeros_like(t), x)
     c0, c1, z = q0 + t[0], q1 + t[1], q2 + t[2]
     front = z > _MIN_DEPTH
@@ -208,12 +142,13 @@ def _pixel_system(R, t, x, m, w, f, valid=None, thr_norm=None):
     sc = f / zs * sw
     pu, pv = c0 / zs, c1 / zs
     ru, rv = f * (pu - m[0]) * sw, f * (pv - m[1]) * sw
-    # _cost's term (behind the camera, z <= _MIN_DEPTH, it divides by _MIN_DEPTH instead of dropping the point)
+    # pixel_cost's term (behind the camera, z <= _MIN_DEPTH, it divides by _MIN_DEPTH, not dropping the point)
     pu2, pv2 = jnp.where(front, pu, c0 / _MIN_DEPTH), jnp.where(front, pv, c1 / _MIN_DEPTH)
     cst = w * ((pu2 - m[0]) ** 2 + (pv2 - m[1]) ** 2)
-    # H, g and the cost are 28 sums over the contiguous point axis. The barrier materialises the
-    # per-point quantities once; without it XLA recomputes them (divisions included) inside each reduction.
-    # 1.5-2x faster on CPU than forming J (6, 2K) and a (6, 2K) x (2K, 6) matmul.
+    # H, g and the cost are 28 sums over the contiguous point axis: 1.5-2x faster on the CPU than forming
+    # J (6, 2K) and a (6, 2K) x (2K, 6) matmul. The barrier asks for the per-point quantities to be written
+    # once, not recomputed in each reduction; XLA:CPU expands barriers before fusion (the optimised program
+    # is the same without it), so it acts on GPU/TPU only (`monst3r_jax.jit.materialize` is the CPU means).
     q0, q1, q2, pu, pv, sc, ru, rv, cst = jax.lax.optimization_barrier((q0, q1, q2, pu, pv, sc, ru, rv, cst))
     Ju = (-q1 * pu * sc, (q2 + q0 * pu) * sc, -q1 * sc, sc, None, -pu * sc)  # None: structurally zero
     Jv = (-(q1 * pv + q2) * sc, q0 * pv * sc, q0 * sc, None, sc, -pv * sc)
@@ -242,13 +177,15 @@ def _object_residuals(R, t, x, m):
     return jnp.stack([c[k] - v[k] * s for k in range(3)])
 
 
-def _cost_object(R, t, x, m, w):
+def object_cost(R, t, x, m, w, f=None):
+    """sum w |r|^2 of :func:`_object_residuals` (``f`` unused: the same signature as :func:`pixel_cost`)."""
     r = _object_residuals(R, t, x, m)
     return jnp.sum(w * jnp.sum(r * r, 0))
 
 
-def _normal_equations_object(R, t, x, m, w):
-    """Gauss-Newton H (6, 6) and g (6,) of the object-space residuals (rotation update on the left).
+def object_system(R, t, x, m, w, f=None):
+    """The object cost's Gauss-Newton system: H (6, 6) and g (6,) of the object-space residuals (rotation
+    update on the left; ``f`` unused).
 
     With q = R x, Q = I - v v^T / n (n = |v|^2; symmetric, idempotent) and A = d c / d(omega, t) =
     [-[q]_x | I] (3 x 6), the Jacobian of r = Q c is Q A, so per point H = A^T Q A = A^T A - a a^T / n with
@@ -263,7 +200,7 @@ def _normal_equations_object(R, t, x, m, w):
     n_inv = 1.0 / (m[0] * m[0] + m[1] * m[1] + 1.0)
     r = tuple(_object_residuals(R, t, x, m))
     u = (q[1] - q[2] * v[1], q[2] * v[0] - q[0], q[0] * v[1] - q[1] * v[0])  # q x v (v_z = 1)
-    q, u, r, n_inv = jax.lax.optimization_barrier((q, u, r, n_inv))  # materialise once (see _normal_equations)
+    q, u, r, n_inv = jax.lax.optimization_barrier((q, u, r, n_inv))  # see pixel_system
     wn = w * n_inv
     sums = {}
     for i in range(3):
@@ -330,42 +267,12 @@ def _solve_spd(A, b):
     return jnp.stack(x, axis=-1)
 
 
-def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, cost: str = "pixel"):
-    """Fixed-step Levenberg-Marquardt with the analytic Jacobian.
+_COSTS = {"pixel": (lambda *a: pixel_system(*a)[:2], pixel_cost), "object": (object_system, object_cost)}
 
-    Same arguments and return as :func:`refine_pose`. ``cost``: "pixel" minimises :func:`_residuals`
-    (pixel reprojection error), "object" the object-space error of :func:`_object_residuals` (SQPnP's,
-    i.e. what cv2 refits on the final inliers; it weights a point's angular error by its squared depth).
-    Each step linearises at the current pose, solves (H + lambda diag(H)) delta = -g and keeps the step
-    only if the cost decreases (lambda / 3 on success, x 4 on failure).
-    """
-    if cost not in ("pixel", "object"):
-        raise ValueError(f"refine_pose_gn: cost must be 'pixel' or 'object', got {cost!r}")
-    dtype = t0.dtype
-    if cost == "pixel":
-        normal = lambda R, t: _normal_equations(R, t, x, m, w, f)  # noqa: E731
-        cost_fn = lambda R, t: _cost(R, t, x, m, w, f)  # noqa: E731
-    else:
-        normal = lambda R, t: _normal_equations_object(R, t, x, m, w)  # noqa: E731
-        cost_fn = lambda R, t: _cost_object(R, t, x, m, w)  # noqa: E731
 
-    def body(_, carry):
-        R, t, lam, cst = carry
-        Hm, g = normal(R, t)
-        R2, t2, ok = _lm_step(R, t, Hm, g, lam)
-        cost2 = cost_fn(R2, t2)
-        better = ok & (cost2 < cst)
-        R, t = jnp.where(better, R2, R), jnp.where(better, t2, t)
-        lam = jnp.where(better, lam / 3.0, lam * 4.0)
-        return R, t, lam, jnp.where(better, cost2, cst)
-
-    init = (R0, t0, jnp.asarray(damping, dtype), cost_fn(R0, t0))
-    carry = init
-    for i in range(steps):  # unrolled: a handful of steps, XLA fuses across them
-        carry = body(i, carry)
-    R, t, _, _ = carry
-    ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
-    return jnp.where(ok, R, R0), jnp.where(ok, t, t0), ok
+def _check_cost(cost: str, where: str) -> None:
+    if cost not in _COSTS:
+        raise ValueError(f"{where}: cost must be 'pixel' or 'object', got {cost!r}")
 
 
 def _lm_step(R, t, Hm, g, lam):
@@ -378,43 +285,116 @@ def _lm_step(R, t, Hm, g, lam):
     return _rotate_left(delta[:3], R), t + delta[3:], ok
 
 
+def _damped_steps(R, t, cst, lam, steps: int, evaluate, linearise=None, system=None):
+    """``steps`` Levenberg-Marquardt steps from (R, t) with cost ``cst`` and damping ``lam``, unrolled (a
+    handful of steps: XLA fuses across them). Each solves (H + lam diag(H)) delta = -g, keeps the step only
+    if the cost decreases, and divides lam by 3 on success, multiplies it by 4 on failure.
+
+    ``system``: (H, g) at (R, t), or None to get it from ``linearise(R, t)``. ``evaluate(R2, t2, last)`` ->
+    (cost at the candidate, its (H, g) or None): a system given there serves the next step if the candidate
+    is kept; with None the next step linearises again. Returns (R, t) (not checked for finiteness)."""
+    for k in range(steps):
+        if system is None:
+            system = linearise(R, t)
+        R2, t2, ok = _lm_step(R, t, *system, lam)
+        c2, nxt = evaluate(R2, t2, k == steps - 1)
+        better = ok & (c2 < cst)
+        R, t, cst = jnp.where(better, R2, R), jnp.where(better, t2, t), jnp.where(better, c2, cst)
+        system = None if nxt is None else tuple(jnp.where(better, a, b) for a, b in zip(nxt, system))
+        lam = jnp.where(better, lam / 3.0, lam * 4.0)
+    return R, t
+
+
+def _finite_or(R, t, R0, t0):
+    ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    return jnp.where(ok, R, R0), jnp.where(ok, t, t0), ok
+
+
+def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, cost: str = "pixel"):
+    """Fixed-step Levenberg-Marquardt with the analytic Jacobian (:func:`_damped_steps`).
+
+    Same arguments and return as :func:`refine_pose`. ``cost``: "pixel" minimises :func:`_residuals`
+    (pixel reprojection error), "object" the object-space error of :func:`_object_residuals` (SQPnP's,
+    i.e. what cv2 refits on the final inliers; it weights a point's angular error by its squared depth).
+    Each step linearises at the current pose."""
+    _check_cost(cost, "refine_pose_gn")
+    system, value = _COSTS[cost]
+    R, t = _damped_steps(R0, t0, value(R0, t0, x, m, w, f), jnp.asarray(damping, t0.dtype), steps,
+                         evaluate=lambda R2, t2, last: (value(R2, t2, x, m, w, f), None),
+                         linearise=lambda R, t: system(R, t, x, m, w, f))
+    return _finite_or(R, t, R0, t0)
+
+
+def refine_rounds(R, t, fit, select, rounds: int, min_keep: float):
+    """The rounds of every refiner: ``rounds`` x (a refit on the current inliers, their re-selection).
+
+    ``select(R, t, last)`` -> (inlier mask (K,) bool, count () int32, aux): aux is what the next refit may
+    reuse (None when ``last``, the final selection); ``fit(R, t, mask, aux)`` -> (R2, t2, ok). A round is
+    kept when its fit is finite (``ok``), the round started with >= 6 inliers and it keeps at least
+    ``min_keep`` of them: cv2 keeps its refit unconditionally; requiring no lost inlier (min_keep 1) rejected
+    refits that only dropped a few near-threshold points. Returns (R, t, mask, count)."""
+    w, cnt, aux = select(R, t, rounds == 0)
+    for r in range(rounds):
+        last = r == rounds - 1
+        R2, t2, ok = fit(R, t, w, aux)
+        w2, cnt2, aux2 = select(R2, t2, last)
+        take = ok & (cnt >= 6) & (cnt2 >= min_keep * cnt)
+        R, t = jnp.where(take, R2, R), jnp.where(take, t2, t)
+        w, cnt = jnp.where(take, w2, w), jnp.where(take, cnt2, cnt)
+        aux = None if last or aux is None else tuple(jnp.where(take, a, b) for a, b in zip(aux2, aux))
+    return R, t, w, cnt
+
+
 def refine_inliers_gn(R, t, x, m, valid, thr_norm, f, rounds: int = 3, steps: int = 2, min_keep: float = 0.5,
                       damping: float = 1e-3):
-    """``rounds`` x (:func:`refine_pose_gn` with the pixel cost on the current inliers, then re-selection of
-    the inliers), the loop of :func:`monst3r_jax.geometry.pnp.pnp_ransac` with its default solver.
-
-    Same arithmetic as calling refine_pose_gn and inlier_mask in turn, in fewer passes over the points: the
-    normal equations, the cost and the inlier count of a pose come from one fused pass
-    (:func:`_pixel_system`), and the system at the re-selected inliers is reused by the next round.
-    A round is kept when its fit is finite, the round started with >= 6 inliers and it keeps at least
-    ``min_keep`` of them. x (3, K), m (2, K), valid (K,) bool. Returns (R, t, mask (K,) bool, count ()).
-    """
+    """:func:`refine_rounds` of :func:`refine_pose_gn` steps with the pixel cost, in fewer passes over the
+    points: the normal equations, the cost and the inlier count of a pose come from one fused pass
+    (:func:`pixel_system`), and the system at the re-selected inliers is reused by the next round's first
+    step. x (3, K), m (2, K), valid (K,) bool. Returns (R, t, mask (K,) bool, count ())."""
     dtype = t.dtype
-    Hm, g, cst, w, cnt = _pixel_system(R, t, x, m, None, f, valid, thr_norm)
-    for r in range(rounds):
+
+    def select(R, t, last):
+        if last:
+            w = inlier_mask(R, t, x, m, valid, thr_norm)
+            return w, jnp.sum(w, dtype=jnp.int32), None
+        Hm, g, cst, w, cnt = pixel_system(R, t, x, m, None, f, valid, thr_norm)
+        return w, cnt, (Hm, g, cst)
+
+    def fit(R, t, w, aux):
         wf = w.astype(dtype)
-        Rc, tc, Hc, gc, cc, lam = R, t, Hm, g, cst, jnp.asarray(damping, dtype)
-        for k in range(steps):
-            R2, t2, ok = _lm_step(Rc, tc, Hc, gc, lam)
-            if k < steps - 1:  # the system at the candidate serves the next step if it is accepted
-                H2, g2, c2, _, _ = _pixel_system(R2, t2, x, m, wf, f)
-            else:
-                c2 = _cost(R2, t2, x, m, wf, f)
-            better = ok & (c2 < cc)
-            Rc, tc, cc = jnp.where(better, R2, Rc), jnp.where(better, t2, tc), jnp.where(better, c2, cc)
-            if k < steps - 1:
-                Hc, gc = jnp.where(better, H2, Hc), jnp.where(better, g2, gc)
-            lam = jnp.where(better, lam / 3.0, lam * 4.0)
-        okf = jnp.all(jnp.isfinite(Rc)) & jnp.all(jnp.isfinite(tc))
-        Rc, tc = jnp.where(okf, Rc, R), jnp.where(okf, tc, t)
-        if r < rounds - 1:  # re-selection + the next round's system in one pass
-            Hn, gn, cn, wn, cntn = _pixel_system(Rc, tc, x, m, None, f, valid, thr_norm)
-        else:
-            wn = inlier_mask(Rc, tc, x, m, valid, thr_norm)
-            cntn = jnp.sum(wn, dtype=jnp.int32)
-        take = okf & (cnt >= 6) & (cntn >= min_keep * cnt)
-        R, t = jnp.where(take, Rc, R), jnp.where(take, tc, t)
-        w, cnt = jnp.where(take, wn, w), jnp.where(take, cntn, cnt)
-        if r < rounds - 1:
-            Hm, g, cst = jnp.where(take, Hn, Hm), jnp.where(take, gn, g), jnp.where(take, cn, cst)
-    return R, t, w, cnt
+        Hm, g, cst = aux
+
+        def evaluate(R2, t2, last):
+            if last:
+                return pixel_cost(R2, t2, x, m, wf, f), None
+            H2, g2, c2, _, _ = pixel_system(R2, t2, x, m, wf, f)
+            return c2, (H2, g2)
+
+        Rc, tc = _damped_steps(R, t, cst, jnp.asarray(damping, dtype), steps, evaluate, system=(Hm, g))
+        return _finite_or(Rc, tc, R, t)
+
+    return refine_rounds(R, t, fit, select, rounds, min_keep)
+
+
+def refine_inliers(R, t, x, m, valid, thr_norm, f, *, solver: str = "gn", cost: str = "pixel", rounds: int = 3,
+                   steps: int = 2, min_keep: float = 0.5):
+    """Refine a pose on its inliers (:func:`refine_rounds`) with ``solver`` "gn" (:func:`refine_pose_gn`,
+    ``steps`` per round; the fused :func:`refine_inliers_gn` for the pixel cost) or "optimistix"
+    (:func:`refine_pose`, at most 2 x ``steps``) on ``cost`` "pixel" or "object".
+    x (3, K), m (2, K), valid (K,) bool. Returns (R, t, mask (K,) bool, count ())."""
+    _check_cost(cost, "refine_inliers")
+    if solver == "gn" and cost == "pixel":
+        return refine_inliers_gn(R, t, x, m, valid, thr_norm, f, rounds=rounds, steps=steps, min_keep=min_keep)
+    if solver not in ("gn", "optimistix"):
+        raise ValueError(f"refine_inliers: solver must be 'gn' or 'optimistix', got {solver!r}")
+
+    def select(R, t, last):
+        w = inlier_mask(R, t, x, m, valid, thr_norm)
+        return w, jnp.sum(w, dtype=jnp.int32), None
+
+    def fit(R, t, w, aux):
+        if solver == "gn":
+            return refine_pose_gn(R, t, x, m, w.astype(t.dtype), f, steps=steps, cost=cost)
+        return refine_pose(R, t, x, m, w.astype(t.dtype), f, max_steps=2 * steps, cost=cost)
+
+    return refine_rounds(R, t, fit, select, rounds, min_keep)

@@ -59,12 +59,13 @@ def _unscale(c2w):
 
 def test_inlier_count_vs_cv2(fx):
     """Same 5 px criterion: we should find at least about as many inliers as cv2 (100 iterations)."""
-    from monst3r_jax.geometry.pnp import pnp_ransac
+    from monst3r_jax.geometry.pnp import PnPOptions, pnp_ransac
 
     H, W = fx["pnp_input_mask"].shape
     yy, xx = np.mgrid[:H, :W]
     pix = np.stack([xx, yy], -1).reshape(-1, 2).astype(np.float32)
-    res = jax.jit(lambda p, m, k: pnp_ransac(p, pix, m, 190.0, np.array([W / 2, H / 2]), k, num_hypotheses=100))(
+    res = jax.jit(lambda p, m, k: pnp_ransac(p, pix, m, 190.0, np.array([W / 2, H / 2]), k,
+                                                  PnPOptions(num_hypotheses=100)))(
         fx["pnp_input_pts3d"].reshape(-1, 3), fx["pnp_input_mask"].reshape(-1), jax.random.key(0)
     )
     assert bool(res.success)

@@ -7,7 +7,7 @@ import scipy.optimize
 from scipy.spatial.transform import Rotation
 
 from monst3r_jax.geometry.pnp_p3p import p3p
-from monst3r_jax.geometry.pnp_refine import _normal_equations, _residuals, refine_pose, refine_pose_gn
+from monst3r_jax.geometry.pnp_refine import _residuals, pixel_system, refine_pose, refine_pose_gn
 
 
 def random_p3p(n, seed=0):
@@ -71,7 +71,7 @@ def test_normal_equations_match_autodiff():
     y0 = jnp.concatenate([jnp.zeros(3), t0])
     J = jax.jacfwd(lambda y: _residuals(y, (R0, x, m, w, f)).reshape(-1))(y0)
     r = _residuals(y0, (R0, x, m, w, f)).reshape(-1)
-    H, g = _normal_equations(R0, t0, x, m, w, f)
+    H, g, _, _, _ = pixel_system(R0, t0, x, m, w, f)
     # w is 0/1 so J^T J of the weighted residuals equals the weighted normal equations
     np.testing.assert_allclose(np.asarray(H), np.asarray(J.T @ J), rtol=1e-4, atol=1e-3 * float(jnp.abs(H).max()))
     np.testing.assert_allclose(np.asarray(g), np.asarray(J.T @ r), rtol=1e-4, atol=1e-4 * float(jnp.abs(g).max()))

@@ -6,7 +6,7 @@ import numpy as np
 import scipy.optimize
 from scipy.spatial.transform import Rotation
 
-from monst3r_jax.geometry.pnp import pnp_ransac
+from monst3r_jax.geometry.pnp import PnPOptions, pnp_ransac
 from monst3r_jax.geometry.pnp_refine import refine_pose, refine_pose_gn
 
 
@@ -86,8 +86,8 @@ def test_refit_kept_when_it_drops_near_threshold_points():
     keys = jax.random.split(jax.random.key(0), n)
 
     def solve(keep):
-        fn = lambda p, u, k: pnp_ransac(p, u, jnp.ones(P, bool), F, jnp.asarray(PP, jnp.float32), k,  # noqa: E731
-                                        num_hypotheses=8, refine_min_keep=keep)
+        opts = PnPOptions(num_hypotheses=8, refine_min_keep=keep)
+        fn = lambda p, u, k: pnp_ransac(p, u, jnp.ones(P, bool), F, jnp.asarray(PP, jnp.float32), k, opts)  # noqa: E731
         return jax.jit(jax.vmap(fn))(pts, pix, keys)
 
     new, old = solve(0.5), solve(1.0)
@@ -101,7 +101,7 @@ def test_refit_kept_when_it_drops_near_threshold_points():
 
 def test_object_normal_equations_match_autodiff():
     """The closed-form A^T Q A sums equal J^T W J and J^T W r of the object residuals (float64 autodiff)."""
-    from monst3r_jax.geometry.pnp_refine import _normal_equations_object, _object_residuals
+    from monst3r_jax.geometry.pnp_refine import _object_residuals, object_system
     from monst3r_jax.geometry.rotation import rotvec_to_rotmat
 
     rng = np.random.default_rng(5)
@@ -122,14 +122,14 @@ def test_object_normal_equations_match_autodiff():
         r = res(y0)
         H_ref = jnp.einsum("k,ika,ikb->ab", args[4], J, J)
         g_ref = jnp.einsum("k,ika,ik->a", args[4], J, r)
-        H, g = _normal_equations_object(*args)
+        H, g = object_system(*args)
         np.testing.assert_allclose(np.asarray(H), np.asarray(H_ref), rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10, atol=1e-10)
 
 
 def test_select_ranked_matches_cumsum_search():
     """The bit-packed two-level index finds the same k-th True entry as searchsorted(cumsum(mask), k + 1)."""
-    from monst3r_jax.geometry.pnp_refine import mask_index, select_ranked
+    from monst3r_jax.geometry.pnp_sample import mask_index, select_ranked
 
     rng = np.random.default_rng(0)
     for P, frac in ((37, 0.5), (1000, 0.03), (4097, 0.9), (64, 1.0), (96, 0.0)):
@@ -172,8 +172,18 @@ def test_solve_spd_and_rotate_left_match_float64_references():
 
 
 def test_pixel_system_matches_separate_passes():
-    """One fused pass = _normal_equations + _cost (+ inlier_mask for the inlier-weighted form)."""
-    from monst3r_jax.geometry.pnp_refine import _cost, _normal_equations, _pixel_system, inlier_mask
+    """One fused pass = the Gauss-Newton system of the pixel residuals (autodiff) + pixel_cost (+ inlier_mask
+    for the inlier-weighted form)."""
+    from monst3r_jax.geometry.pnp_refine import _residuals, inlier_mask, pixel_cost, pixel_system
+
+    def _normal_equations(R, t, x, m, w, f):  # J^T J and J^T r at y = (0, t), points behind the camera dropped
+        w = w * ((R @ x)[2] + t[2] > 1e-6)
+        y = jnp.concatenate([jnp.zeros(3, t.dtype), t])
+        r = lambda y: _residuals(y, (R, x, m, jnp.sqrt(w), f)).reshape(-1)  # noqa: E731
+        J = jax.jacfwd(r)(y)
+        return J.T @ J, J.T @ r(y)
+
+    _cost, _pixel_system = pixel_cost, pixel_system
 
     rng = np.random.default_rng(2)
     K, f = 512, 300.0

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from monst3r_jax.geometry.pnp import pnp_ransac
+from monst3r_jax.geometry.pnp import PnPOptions, pnp_ransac
 
 F, PP, HW = 300.0, np.array([320.0, 240.0]), (480, 640)
 P, OUTLIER_FRAC, NOISE_PX = 500, 0.3, 0.5
@@ -105,4 +105,7 @@ def test_bad_shapes_raise():
     with pytest.raises(ValueError, match="mask must be"):
         pnp_ransac(pts, pix, np.ones(P + 1, bool), F, PP, jax.random.key(0))
     with pytest.raises(ValueError, match="refine_solver"):
-        pnp_ransac(pts, pix, np.ones(P, bool), F, PP, jax.random.key(0), refine_solver="x")
+        PnPOptions(refine_solver="x")
+    with pytest.raises(TypeError, match="options must be a PnPOptions"):
+        pnp_ransac(pts, pix, np.ones(P, bool), F, PP, jax.random.key(0), {"refine_solver": "gn"})
+    assert hash(PnPOptions()) == hash(PnPOptions()) and PnPOptions(refine_rounds=2) != PnPOptions()
