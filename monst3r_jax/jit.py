@@ -3,13 +3,12 @@
 Why: jaxlib 0.10's CPU backend routes eligible elementwise/reduction fusions to YNNPACK and matmuls to
 XNNPACK by default. For the alignment kernels (long pixel axes, many small fused expressions, K-heavy
 GEMMs such as (207, 36864) @ (36864, 207)) both are slower than XLA's own loop emitter and Eigen GEMM
-on the 2-core Xeon we test on: the LM per-frame system ran 1.7x faster without YNN fusions and its
-Schur GEMM 2.2x faster without XNNPACK (measured side by side, `benchmarks/align_lm.py`, BENCHMARKS.md).
-The vmapped PnP-RANSAC gains 1.1-1.5x too (`benchmarks/pnp.py --xla default,tuned`), so its jitted
-entry points (geometry/pair_viewer.py, pipeline.py) use these options. The network forward does not:
-at full size it is neutral within the noise, on small configs YNN fusions are 2x faster, and
-``xla_cpu_use_xnnpack`` / ``xla_cpu_use_onednn`` leave its compiled program unchanged
-(`benchmarks/forward.py --xla default,tuned`; BENCHMARKS.md, "XLA:CPU compiler options").
+on a 2-core Xeon: the LM per-frame system ran 1.7x faster without YNN fusions and its Schur GEMM 2.2x
+faster without XNNPACK (`python benchmarks/align_lm.py`, side by side). The vmapped PnP-RANSAC gains
+1.1-1.5x too (`python benchmarks/pnp.py --xla default,tuned`), so its jitted entry points
+(geometry/pair_viewer.py, pipeline.py) use these options. The network forward does not: at full size it
+is neutral within the noise, on small configs YNN fusions are 2x faster, and ``xla_cpu_use_xnnpack`` /
+``xla_cpu_use_onednn`` leave its compiled program unchanged (`python benchmarks/forward.py --xla default,tuned`).
 The options are applied per function (``jax.jit(..., compiler_options=...)``), never process-wide, and
 only when the default backend is the CPU (on GPU/TPU the function is a plain ``jax.jit``).
 ``MONST3R_JAX_DEFAULT_XLA=1`` turns the tuning off (plain jit everywhere) for comparisons.
@@ -66,13 +65,13 @@ def release_programs() -> None:
     compilation cache is on (`enable_compilation_cache`; the CLI turns it on).
 
     Why: a loaded XLA:CPU program stays resident while JAX's caches hold it, and it is large: the self-mask
-    stage's PairViewer program (830 fusions) keeps ~150 MB of kernels and compiler state, far more than its
-    23 MB of buffers (room_orbit, 24 frames, 190 pairs); without this the stages' programs stack on the
-    solver's peak. Deleting one function's cache is not enough (JAX's compilation caches keep the
-    executable), so every cache is cleared (what ``jax.clear_caches`` does) except the jit tracing cache:
-    calling a released function again skips the tracing (~0.6 s of the LM's ~1.5 s reload on room_orbit)
-    and compiles, or loads from the persistent cache (`enable_compilation_cache`). That part uses JAX
-    internals; where they differ (another JAX version) this is ``jax.clear_caches()``.
+    stage's PairViewer program (830 fusions at 24 frames, 190 pairs) keeps ~150 MB of kernels and compiler
+    state, far more than its 23 MB of buffers; without this the stages' programs stack on the solver's peak
+    (`python benchmarks/align_e2e.py --cache warm`, peak RSS). Deleting one function's cache is not enough
+    (JAX's compilation caches keep the executable), so every cache is cleared (what ``jax.clear_caches``
+    does) except the jit tracing cache: calling a released function again skips the tracing (~0.6 s of the
+    LM's ~1.5 s reload) and compiles, or loads from the persistent cache (`enable_compilation_cache`).
+    That part uses JAX internals; where they differ (another JAX version) this is ``jax.clear_caches()``.
     ``AlignConfig.release_programs=False`` keeps everything, e.g. when the caller's own jitted functions
     must stay warm."""
     clear_loaded()
@@ -152,8 +151,8 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     # every program, however quick to compile: a fresh `align` process otherwise recompiles ~100 small ones
-    # (eager ops, the mask and PnP kernels; room_orbit's self-mask stage 17.5 s in a new process at the 1 s
-    # default vs 6.3 s with all cached and 3.7 s warm in-process). The entries are small (85 of them: 1 MB).
+    # (eager ops, the mask and PnP kernels; the self-mask stage took 17.5 s at the 1 s default, 6.3 s with all
+    # cached: `python benchmarks/align_e2e.py --cache warm`). The entries are small (85 of them: 1 MB).
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 
@@ -165,7 +164,8 @@ def materialize(tree, live):
     Why: ``jax.lax.optimization_barrier`` does not do this on XLA:CPU (the CPU pipeline expands the barriers
     before fusion). A fused elementwise chain that feeds a broadcasting consumer is then recomputed for every
     element of the broadcast: the LM flow weights (mask, residual, Huber weight; (D, 2, P)) were re-evaluated
-    for each of the 7 Jacobian rows in two fusions that took 1.35 of the ~5 s of one room_orbit LM step.
+    for each of the 7 Jacobian rows in two fusions that took 1.35 of the ~5 s of one LM step
+    (`python benchmarks/align_lm.py`).
     On the CPU the values pass through one branch of a ``lax.cond``; XLA compiles a branch as its own
     computation, whose results are buffers. ``live``: a traced bool that is True at run time and that the
     compiler cannot fold (e.g. ``n >= 0`` for a scanned frame index; a conditional on a constant is removed);

@@ -52,9 +52,10 @@ def tune_malloc(mmap_threshold: int = 1 << 20) -> bool:
     Why: by default glibc raises the threshold up to 32 MB each time a large block is freed, so the
     pipeline's many 1-30 MB temporaries (XLA:CPU buffers, per-chunk numpy arrays) then come from the heap
     arenas, where fragmentation keeps them resident after they are freed. A fixed 1 MB threshold gives each
-    such block its own mapping, returned to the OS on free: room_orbit's self-mask stage left 110 MB resident
-    before, 48 MB with it, at no measurable cost in time. Called by the CLI (process-wide setting); a
-    library user may call it once at start-up. No-op where glibc is not available."""
+    such block its own mapping, returned to the OS on free: the bench alignment's self-mask stage left 110 MB
+    resident before, 48 MB with it, at no measurable cost in time (`python benchmarks/align_e2e.py`).
+    Called by the CLI (process-wide setting); a library user may call it once at start-up. No-op where glibc
+    is not available."""
     import ctypes
 
     try:
@@ -67,8 +68,9 @@ def release_memory() -> None:
     """Return freed heap pages to the OS (glibc ``malloc_trim``) between pipeline stages.
 
     Why: XLA's compiler and the stages' temporaries free their memory, but glibc keeps the pages in its
-    arenas, so the process RSS only grows and each stage's peak stacks on the previous ones (measured on the
-    room_orbit alignment: ~300 MB held after one LM compile). No-op where glibc is not available."""
+    arenas, so the process RSS only grows and each stage's peak stacks on the previous ones (~300 MB held
+    after one LM compile in the bench alignment, `python benchmarks/align_e2e.py`). No-op where glibc is not
+    available."""
     import ctypes
 
     try:
