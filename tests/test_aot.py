@@ -34,6 +34,8 @@ if sys.argv[3] == "foreign":  # files written on a machine with other CPU featur
     aot.machine_fingerprint = lambda platform, kind: "f" * 24
 if sys.argv[3] == "oldjax":  # a JAX release whose internals were not checked
     aot.SUPPORTED_JAX = ((0, 1),)
+if sys.argv[3] == "nostore":  # plain jit: the program goes to JAX's persistent cache only
+    aot.PersistentFunction._find = lambda self, args, kwargs: None
 
 class Pair(NamedTuple):
     a: jax.Array
@@ -121,6 +123,19 @@ def test_a_stored_executable_loads_in_a_new_process_without_tracing(tmp_path):
     k2.unlink()
     assert _run(cache)["traces"] == 1
     assert not stale.exists() and len(_files(cache)) == 2
+
+
+def test_a_program_in_jax_cache_is_still_compiled_afresh_for_the_store(tmp_path):
+    """An executable loaded from JAX's cache serialises without its machine code on XLA:CPU, so the store's
+    compile must skip that cache (for its own thread only): the file it writes then loads in a new process."""
+    cache = tmp_path / "xla"
+    assert _run(cache, mode="nostore")["traces"] == 1 and _files(cache) == []
+    assert any(cache.iterdir())  # JAX's cache holds the program now
+    second = _run(cache)
+    assert second["traces"] == 1 and len(_files(cache)) == 1 and all(second["flags"])
+    third = _run(cache)
+    assert third["traces"] == 0  # loaded from the file, not recompiled after a failed load
+    assert third["chol"] == second["chol"]
 
 
 def test_a_damaged_file_is_compiled_again_and_replaced(tmp_path):
