@@ -90,36 +90,15 @@ def _frame(p):
     return jnp.stack([u, v, w], axis=-1), ok1 & ok2
 
 
-def p3p(bearings, points, newton_steps: int = 3):
-    """All P3P poses of three correspondences.
+def _sym(d0, d1, d2, o01, o02, o12):
+    """(..., 3, 3) symmetric matrix from its diagonal and upper entries."""
+    return jnp.stack([jnp.stack([d0, o01, o02], -1), jnp.stack([o01, d1, o12], -1), jnp.stack([o02, o12, d2], -1)],
+                     -2)
 
-    Args:
-      bearings: (..., 3, 3) unit bearing vectors y_i (rows) in the camera frame (OpenCV: z forward).
-      points: (..., 3, 3) world points x_i (rows), same order.
-    Returns:
-      R (..., 4, 3, 3), t (..., 4, 3) world-to-camera (``c = R x + t``) and valid (..., 4) bool.
-      Invalid slots hold the identity / zero translation (finite, never NaN).
-    """
-    y, x = bearings, points
-    y0, y1, y2 = y[..., 0, :], y[..., 1, :], y[..., 2, :]
-    b12, b13, b23 = _dot(y0, y1), _dot(y0, y2), _dot(y1, y2)
-    a12 = _dot(x[..., 0, :] - x[..., 1, :], x[..., 0, :] - x[..., 1, :])
-    a13 = _dot(x[..., 0, :] - x[..., 2, :], x[..., 0, :] - x[..., 2, :])
-    a23 = _dot(x[..., 1, :] - x[..., 2, :], x[..., 1, :] - x[..., 2, :])
-    z = jnp.zeros_like(b12)
-    o = jnp.ones_like(b12)
 
-    def sym(d0, d1, d2, o01, o02, o12):
-        return jnp.stack(
-            [jnp.stack([d0, o01, o02], -1), jnp.stack([o01, d1, o12], -1), jnp.stack([o02, o12, d2], -1)], -2
-        )
-
-    M12 = sym(o, o, z, -b12, z, z)
-    M13 = sym(o, z, o, z, -b13, z)
-    M23 = sym(z, o, o, z, z, -b23)
-    D1 = a23[..., None, None] * M12 - a12[..., None, None] * M23
-    D2 = a23[..., None, None] * M13 - a13[..., None, None] * M23
-
+def _line_directions(D1, D2):
+    """The 4 candidate directions of the depth vector lam (..., 4, 3) and their validity (..., 4): the lines of
+    the degenerate member D0 = D1 + gamma D2 of the conic pencil, intersected with the conic D1 (or D2)."""
     # det(D1 + g D2) = det D1 + g tr(adj(D1) D2) + g^2 tr(adj(D2) D1) + g^3 det D2
     c1 = jnp.sum(jnp.swapaxes(_adj3(D1), -1, -2) * D2, axis=(-2, -1))
     c2 = jnp.sum(jnp.swapaxes(_adj3(D2), -1, -2) * D1, axis=(-2, -1))
@@ -157,8 +136,48 @@ def p3p(bearings, points, newton_steps: int = 3):
             d = al[..., None] * e3 + be[..., None] * m
             lams.append(d)
             oks.append(base_ok & ok_m & ok_d)
-    d = jnp.stack(lams, axis=-2)  # (..., 4, 3)
-    ok = jnp.stack(oks, axis=-1)  # (..., 4)
+    return jnp.stack(lams, axis=-2), jnp.stack(oks, axis=-1)
+
+
+def _pose_from_depths(lam, ok, y, x):
+    """R (..., 4, 3, 3), t (..., 4, 3), ok (..., 4) of the camera points lam_i y_i registered to x."""
+    ok = ok & jnp.all(lam > 0, axis=-1) & jnp.all(jnp.isfinite(lam), axis=-1)
+    cam = lam[..., :, None] * y[..., None, :, :]  # (..., 4, 3 points, 3)
+    Fc, okc = _frame(cam)
+    Fw, okw = _frame(x)
+    R = jnp.matmul(Fc, jnp.swapaxes(Fw, -1, -2)[..., None, :, :], precision=_HI)
+    xm = jnp.mean(x, axis=-2)[..., None, :]
+    t = jnp.mean(cam, axis=-2) - jnp.einsum("...ij,...j->...i", R, xm, precision=_HI)
+    ok = ok & okc & okw[..., None] & jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), -1)
+    R = jnp.where(ok[..., None, None], R, jnp.eye(3, dtype=R.dtype))
+    t = jnp.where(ok[..., None], t, 0.0)
+    return R, t, ok
+
+
+def p3p(bearings, points, newton_steps: int = 3):
+    """All P3P poses of three correspondences.
+
+    Args:
+      bearings: (..., 3, 3) unit bearing vectors y_i (rows) in the camera frame (OpenCV: z forward).
+      points: (..., 3, 3) world points x_i (rows), same order.
+    Returns:
+      R (..., 4, 3, 3), t (..., 4, 3) world-to-camera (``c = R x + t``) and valid (..., 4) bool.
+      Invalid slots hold the identity / zero translation (finite, never NaN).
+    """
+    y, x = bearings, points
+    y0, y1, y2 = y[..., 0, :], y[..., 1, :], y[..., 2, :]
+    b12, b13, b23 = _dot(y0, y1), _dot(y0, y2), _dot(y1, y2)
+    a12 = _dot(x[..., 0, :] - x[..., 1, :], x[..., 0, :] - x[..., 1, :])
+    a13 = _dot(x[..., 0, :] - x[..., 2, :], x[..., 0, :] - x[..., 2, :])
+    a23 = _dot(x[..., 1, :] - x[..., 2, :], x[..., 1, :] - x[..., 2, :])
+    z = jnp.zeros_like(b12)
+    o = jnp.ones_like(b12)
+    M12 = _sym(o, o, z, -b12, z, z)
+    M13 = _sym(o, z, o, z, -b13, z)
+    M23 = _sym(z, o, o, z, z, -b23)
+    D1 = a23[..., None, None] * M12 - a12[..., None, None] * M23
+    D2 = a23[..., None, None] * M13 - a13[..., None, None] * M23
+    d, ok = _line_directions(D1, D2)  # (..., 4, 3), (..., 4)
 
     # scale: sum_ij lam^T M_ij lam = sum_ij a_ij; sign: positive depths
     Ms = jnp.stack([M12, M13, M23], axis=-3)[..., None, :, :, :]  # (..., 1, 3, 3, 3)
@@ -176,15 +195,4 @@ def p3p(bearings, points, newton_steps: int = 3):
         good = jnp.abs(det) > 1e-30
         step = jnp.einsum("...ij,...j->...i", _adj3(J), res, precision=_HI) / jnp.where(good, det, 1.0)[..., None]
         lam = jnp.where(good[..., None], lam - step, lam)
-
-    ok = ok & jnp.all(lam > 0, axis=-1) & jnp.all(jnp.isfinite(lam), axis=-1)
-    cam = lam[..., :, None] * y[..., None, :, :]  # (..., 4, 3 points, 3)
-    Fc, okc = _frame(cam)
-    Fw, okw = _frame(x)
-    R = jnp.matmul(Fc, jnp.swapaxes(Fw, -1, -2)[..., None, :, :], precision=_HI)
-    xm = jnp.mean(x, axis=-2)[..., None, :]
-    t = jnp.mean(cam, axis=-2) - jnp.einsum("...ij,...j->...i", R, xm, precision=_HI)
-    ok = ok & okc & okw[..., None] & jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), -1)
-    R = jnp.where(ok[..., None, None], R, jnp.eye(3, dtype=R.dtype))
-    t = jnp.where(ok[..., None], t, 0.0)
-    return R, t, ok
+    return _pose_from_depths(lam, ok, y, x)
