@@ -4,7 +4,10 @@ Why: JAX's persistent compilation cache skips XLA's compile, but every new proce
 function and lowers it to StableHLO before it can look the program up; for the alignment's largest programs
 (the LM step, the self-mask PairViewer) that is about a second each in every process
 (`python benchmarks/aot.py`). Here the compiled executable itself is stored
-(``jax.experimental.serialize_executable``) and loaded back without tracing or lowering.
+(``jax.experimental.serialize_executable``) and loaded back without tracing or lowering. Kept over
+``jax.export`` + JAX's persistent cache, which still lowers the exported module, hashes it and reads the
+cache in every process: a warm bench alignment took ~30 % less CPU time with the store
+(`python benchmarks/aot.py --modes store,export --cache warm`).
 
 Key: the function's module and name, its static arguments (``repr``), the tree structure and the abstract
 values (shape, dtype, weak type) of its other arguments, plus a salt over everything else the program can
