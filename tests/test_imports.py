@@ -12,6 +12,8 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "monst3r_jax"
 ALLOWED_CYCLES = {
     # removed by the align redesign (window reuses api's stages; api dispatches to window)
     ("monst3r_jax.align.api", "monst3r_jax.align.window"),
+    # closed by a late import (SAM2Config.from_yaml loads the YAML reader, which builds configs): to be split
+    ("monst3r_jax.sam2.config", "monst3r_jax.sam2.yaml_config"),
 }
 
 # Late imports outside commands/: (importing module, imported module) -> the reason, one line each.
@@ -37,6 +39,20 @@ LATE_ALLOWED = {
     # the CLI: `--help` and argument errors answer without importing JAX
     ("monst3r_jax.cli", "monst3r_jax.jit"): "JAX loads only once a command runs",
     ("monst3r_jax.cli", "monst3r_jax.utils"): "process set-up only once a command runs",
+    ("monst3r_jax.cli", "monst3r_jax"): "the version string, read when the parser is built",
+    ("monst3r_jax.outputs", "monst3r_jax"): "the version string, read when the run record is written",
+    ("monst3r_jax.report", "monst3r_jax.eval.pose"): "scipy loads only when a ground truth is drawn",
+    # flow and SAM2 backends: the Flax model of the configured backend loads only when it is built
+    ("monst3r_jax.flow.flow_load", "monst3r_jax.atomic"): "only the weight conversion writes files",
+    ("monst3r_jax.flow.flow_load", "monst3r_jax.io.hf"): "the Hub client loads only for repo ids",
+    ("monst3r_jax.flow.flow_params", "monst3r_jax.flow.raft_v1"): "the RAFT model loads only for its config",
+    ("monst3r_jax.flow.flow_params", "monst3r_jax.flow.sea_raft"): "the SEA-RAFT model loads only for its config",
+    ("monst3r_jax.sam2.config", "monst3r_jax.sam2.yaml_config"): "YAML support loads only for a YAML config",
+    ("monst3r_jax.sam2.load", "monst3r_jax.sam2.keys_video"): "the video-model keys load only with the weights",
+    ("monst3r_jax.sam2.load", "monst3r_jax.sam2.model"): "flax loads only when the model is built",
+    ("monst3r_jax.sam2.refiner", "monst3r_jax.sam2"): "the refiner's entry point loads on the first call",
+    ("monst3r_jax.sam2.refiner", "monst3r_jax.sam2.load"): "the weights load only in from_weights",
+    ("monst3r_jax.train.trainer", "monst3r_jax.atomic"): "only the metrics rewrite after a resume writes files",
     # the runner above the pipeline loads the stages a benchmark needs (pose-only runs skip the alignment)
     ("monst3r_jax.eval.runner", "monst3r_jax.align.api"): "the alignment loads only for runs that align",
     ("monst3r_jax.eval.runner", "monst3r_jax.align.config"): "the alignment loads only for runs that align",
