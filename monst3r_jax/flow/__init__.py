@@ -10,6 +10,8 @@
       model, variables = load_flow_model("Tartan-C-T-TSKH-spring540x960-M.pth")
       flow = model.apply(variables, image1, image2, iters=20)   # (B,H,W,3) in [0,255] -> (B,H,W,2) (dx, dy)
 
+* :class:`RAFTFlow` - the FlowBackend running such a network on every edge (batched, jitted, sharded).
+
 Names are imported lazily (the networks pull in flax, DIS pulls in OpenCV).
 """
 
@@ -34,6 +36,7 @@ _EXPORTS = {
     "save_flow_model": "monst3r_jax.flow.flow_load",
     "init_flow_model": "monst3r_jax.flow.flow_params",
     "build_flow_model": "monst3r_jax.flow.flow_params",
+    "RAFTFlow": "monst3r_jax.flow.raft_backend",
 }
 
 __all__ = sorted(_EXPORTS)
