@@ -16,11 +16,13 @@ official viser visualizer and evo read them unchanged:
 | reconstruction.npz | every array above in one file |
 | colmap/{cameras,images,points3D}.txt | static part as a COLMAP text model |
 | report.html, report_trajectory.svg, report_frames.png | static report: trajectory top view, frame strips |
+| meta.json | the run's metadata (`Reconstruction.meta`: frames, pairs, which flow ran, stage times), if any |
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
 from concurrent.futures import ThreadPoolExecutor
@@ -204,6 +206,8 @@ def write_output_folder(out: str | os.PathLike, rec: Reconstruction, overwrite: 
     def small(tmp):
         write_tum(tmp / "pred_traj.txt", rec.c2w, quat_order="xyzw" if tum_standard else "wxyz")
         write_intrinsics(tmp / "pred_intrinsics.txt", rec.intrinsics)
+        if rec.meta:
+            (tmp / "meta.json").write_text(json.dumps(rec.meta, indent=1, default=str) + "\n")
         write_ply(tmp / "points.ply", world[keep], rec.images[keep], dyn[keep].astype(np.uint8), rec.conf[keep])
         if colmap:
             static = keep & ~dyn

@@ -40,10 +40,15 @@ class PipelineConfig:
     align: AlignConfig = AlignConfig()
     lm_iters: int | None = None
     progress: bool = True
+    flow: str = "dis"  # 'dis' | 'sea-raft' | 'raft' (monst3r_jax.flow.choice)
+    flow_weights: str | None = None  # checkpoint of the learned flow ('sea-raft' / 'raft')
 
     def __post_init__(self):
+        from monst3r_jax.flow.choice import check_flow_choice
+
         if self.mode not in ("optimize", "feedforward"):
             raise ValueError(f"mode must be 'optimize' or 'feedforward', got {self.mode!r}")
+        check_flow_choice(self.flow, self.flow_weights)
 
 
 def _graph(cfg: PipelineConfig, n: int) -> str:
@@ -132,16 +137,32 @@ def output_masks(res, parity: bool) -> np.ndarray:
     return sam2 if parity and sam2 is not None else res.dynamic_masks
 
 
+def _flow_meta(pairs: PairsData, cfg: PipelineConfig) -> str:
+    from monst3r_jax.flow.choice import describe_flow
+
+    if pairs.n_frames == 2 or cfg.align.flow_loss_weight <= 0:
+        return "none (no flow term)"
+    if pairs.flow_ij is not None:
+        return "from the pairs"
+    return describe_flow(cfg.flow, cfg.flow_weights)
+
+
 def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfig(),
-                           mask_refiner=None) -> Reconstruction:
-    """``mask_refiner``: see ``align.api.global_align`` (SAM2 refinement of the self masks; None: off)."""
+                           mask_refiner=None, flow_backend=None) -> Reconstruction:
+    """``mask_refiner``: see ``align.api.global_align`` (SAM2 refinement of the self masks; None: off).
+    ``flow_backend``: a loaded backend for ``cfg.flow`` (default: built here from ``cfg.flow`` /
+    ``cfg.flow_weights``; None = DIS)."""
     from monst3r_jax.align.api import global_align
+    from monst3r_jax.flow.choice import make_flow_backend
 
     if pairs.n_frames == 2:
         return _pair_viewer_reconstruction(pairs)
+    flow = _flow_meta(pairs, cfg)
+    if flow_backend is None and pairs.flow_ij is None and cfg.align.flow_loss_weight > 0:
+        flow_backend = make_flow_backend(cfg.flow, cfg.flow_weights, progress=cfg.progress)
     res = global_align(pairs, cfg.align, solver=cfg.solver, parity=cfg.parity, lm_iters=cfg.lm_iters,
-                       progress=cfg.progress, mask_refiner=mask_refiner)
-    meta = {f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()}
+                       progress=cfg.progress, mask_refiner=mask_refiner, flow_backend=flow_backend)
+    meta = {"flow": flow, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()}}
     meta["final objective"] = f"{res.losses['total']:.6g}"
     return Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
                           conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, cfg.parity),
@@ -157,10 +178,18 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
     frames = _as_frames(frames_or_path, config)
     times["load"] = time.perf_counter() - t
     n = len(frames.images)
+    flow_backend = None
     if config.mode == "feedforward":
         edges = make_pairs(n, "oneref_mid", symmetrize=False)
     else:
         edges = make_pairs(n, _graph(config, n), symmetrize=True)
+        if n > 2 and config.align.flow_loss_weight > 0 and config.flow != "dis":
+            from monst3r_jax.flow.choice import make_flow_backend
+
+            # loaded before the network stage: a wrong flow checkpoint fails in seconds, not after it
+            t = time.perf_counter()
+            flow_backend = make_flow_backend(config.flow, config.flow_weights, progress=config.progress)
+            times["flow model"] = time.perf_counter() - t
     t = time.perf_counter()
     pairs = predict_pairs(frames, model, params, edges, config.batch_size, config.progress)
     times["network"] = time.perf_counter() - t
@@ -172,7 +201,7 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
     if config.mode == "feedforward":
         rec = _feedforward_reconstruction(pairs, ref=n // 2)
     else:
-        rec = reconstruct_from_pairs(pairs, config, mask_refiner)
+        rec = reconstruct_from_pairs(pairs, config, mask_refiner, flow_backend=flow_backend)
     times["geometry"] = time.perf_counter() - t
     rec.meta = {"frames": n, "pairs": len(edges), "mode": config.mode,
                 **{f"time {k} (s)": f"{v:.2f}" for k, v in times.items()}, **rec.meta,

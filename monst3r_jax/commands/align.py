@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+from monst3r_jax.commands.flow_args import add_flow_arguments, check_flow_arguments, flow_for_pairs
+
 
 def add_parser(sub):
     p = sub.add_parser("align", help="global alignment of a saved-pairs file, writing the official output folder")
@@ -28,6 +30,7 @@ def add_parser(sub):
     p.add_argument("--prev-output", default=None,
                    help="continue a previous output folder: its last int(size*overlap) frames are the first frames "
                         "of --pairs and stay frozen (implies --window-wise)")
+    add_flow_arguments(p, when="when the pairs file holds no flows")
     p.add_argument("--tum-standard", action="store_true", help="pred_traj.txt quaternions scalar-last")
     p.add_argument("--sam2-weights", default=None,
                    help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
@@ -50,8 +53,10 @@ def run(args) -> int:
     check_output_folder(args.output, args.overwrite)
     if args.sam2_weights is not None and (args.window_wise or args.prev_output is not None):
         raise ValueError("--sam2-weights is not available with --window-wise / --prev-output")
+    check_flow_arguments(args)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     pairs = load_pairs(args.pairs)
+    flow_backend, flow = flow_for_pairs(args, pairs.flow_ij is not None, args.flow_loss_weight > 0)
     cfg = AlignConfig(niter=args.niter, schedule=args.schedule, lr=args.lr, flow_loss_weight=args.flow_loss_weight,
                       translation_weight=args.translation_weight,
                       temporal_smoothing_weight=args.temporal_smoothing_weight, chunk_size=args.chunk_size,
@@ -61,16 +66,17 @@ def run(args) -> int:
         from monst3r_jax.align.window import global_align_windowed
 
         res = global_align_windowed(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
-                                    prev_output=args.prev_output)
+                                    prev_output=args.prev_output, flow_backend=flow_backend)
     else:
         res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
-                           mask_refiner=refiner)
+                           mask_refiner=refiner, flow_backend=flow_backend)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
     rec = Reconstruction(images=images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, args.parity),
                          pts3d=res.pts3d,
-                         meta={"pairs": n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
+                         meta={"pairs": n_edges, "flow": flow,
+                               **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
                                "final objective": f"{res.losses['total']:.6g}"})
     write_output_folder(args.output, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
     print(f"aligned {n_frames} frames, {n_edges} pairs: "

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from monst3r_jax.commands.flow_args import add_flow_arguments
+
 # = sorted(monst3r_jax.eval.benchmarks.BENCHMARKS) + synthetic (kept literal so that building the CLI parser
 # does not import numpy/scipy; a test checks they agree)
 BENCHMARK_NAMES = ("bonn_depth", "bonn_pose", "davis", "kitti_depth", "nyu_depth", "scannet_pose", "sintel_depth",
@@ -52,6 +54,9 @@ def add_parser(sub):
     p.add_argument("--niter", type=int, default=300, help="Adam iterations (also sets the flow-term start)")
     p.add_argument("--lm-iters", type=int, default=None, help="cap on LM iterations")
     p.add_argument("--batch-size", type=int, default=16, help="network batch size")
+    add_flow_arguments(p, default=None,
+                       when="default: dis, or with --flow-weights the official protocol's network: raft (RAFT v1, "
+                            "raft-sintel.pth) on the Sintel benchmarks, sea-raft elsewhere")
     p.add_argument("--overwrite", action="store_true", help="recompute metrics even if metrics.json exists")
     p.add_argument("--official-quat-quirk", action="store_true",
                    help="TUM/Bonn: misread GT quaternions as the official code does (changes RPE only)")
@@ -101,7 +106,7 @@ class _NetworkReconstructor:
                             translation_weight=run.get("translation_weight", 1.0))
         cfg = PipelineConfig(size=a.size, num_frames=len(images), scene_graph=run.get("scene_graph",
                              "swinstride-5-noncyclic"), batch_size=a.batch_size, solver=a.solver, align=align,
-                             lm_iters=a.lm_iters, progress=False)
+                             lm_iters=a.lm_iters, progress=False, flow=_flow(a), flow_weights=a.flow_weights)
         rec = reconstruct(frames, model, params, cfg)
         write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
 
@@ -126,9 +131,18 @@ class _NetworkReconstructor:
             np.save(tmp, depth)
 
 
+def _flow(args) -> str:
+    from monst3r_jax.eval.runner import protocol_flow
+
+    return protocol_flow(args.benchmark, getattr(args, "flow", None), getattr(args, "flow_weights", None))
+
+
 def _settings(args, **extra) -> dict:
+    # the flow only when learned: metrics.json of earlier (DIS) runs keep matching
+    flow = _flow(args)
+    learned = {"flow": flow, "flow_weights": str(args.flow_weights)} if flow != "dis" else {}
     return {"frames": args.frames, "solver": args.solver or "lm", "niter": args.niter, "lm_iters": args.lm_iters,
-            **extra}
+            **learned, **extra}
 
 
 def _synthetic_items(args, out: Path):
@@ -206,6 +220,11 @@ def run(args) -> int:
 
     if args.frames < 0 or args.frames == 1:
         raise ValueError(f"--frames must be 0 (all) or >= 2, got {args.frames}")
+    from monst3r_jax.flow.choice import check_flow_choice
+
+    check_flow_choice(_flow(args), args.flow_weights)
+    if args.benchmark == "synthetic" and _flow(args) != "dis":
+        raise ValueError("--benchmark synthetic aligns with DIS flow, as the official bench run did: drop --flow")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     if args.benchmark == "synthetic":

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+from monst3r_jax.commands.flow_args import add_flow_arguments
+
 
 def add_parser(sub):
     p = sub.add_parser("reconstruct", help="video / image folder -> poses, depth, masks, 4D point cloud")
@@ -19,6 +21,7 @@ def add_parser(sub):
     p.add_argument("--solver", choices=("adam", "lm"), default=None)
     p.add_argument("--parity", action="store_true", help="official quirks (see monst3r_jax.align.api)")
     p.add_argument("--niter", type=int, default=300)
+    add_flow_arguments(p)
     p.add_argument("--save-pairs", default=None, help="also write the saved-pairs .npz (re-run `align` on it)")
     p.add_argument("--tum-standard", action="store_true")
     p.add_argument("--sam2-weights", default=None,
@@ -41,11 +44,13 @@ def run(args) -> int:
     out = pathlib.Path(args.output)
     check_output_folder(out, args.overwrite)
     t0 = time.perf_counter()
-    model, params = load_model(args.weights)
-    refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
+    # the config first: a bad --flow / --flow-weights is refused before the checkpoint loads
     cfg = PipelineConfig(size=args.size, fps=args.fps, num_frames=args.num_frames, mode=args.mode,
                          scene_graph=args.scene_graph, batch_size=args.batch_size, solver=args.solver,
-                         parity=args.parity, align=AlignConfig(niter=args.niter))
+                         parity=args.parity, align=AlignConfig(niter=args.niter), flow=args.flow,
+                         flow_weights=args.flow_weights)
+    model, params = load_model(args.weights)
+    refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     rec = reconstruct(args.input, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
     write_output_folder(out, rec, overwrite=args.overwrite, tum_standard=args.tum_standard)
     summary = ", ".join(f"{k}: {v}" for k, v in rec.meta.items())

@@ -31,6 +31,17 @@ SYNTHETIC_DEPTH = {
 _FRAME_RE = re.compile(r"frame_(\d+)\.npy$")
 
 
+def protocol_flow(benchmark: str, flow: str | None, flow_weights) -> str:
+    """The flow network a benchmark's run uses (PIPELINE §5.1 'sintel_ckpt'): ``flow`` when given; else, with
+    ``flow_weights``, RAFT v1 for the Sintel benchmarks (the official eval loads ``raft-sintel.pth`` there) and
+    SEA-RAFT for the others; DIS without weights."""
+    if flow is not None:
+        return flow
+    if flow_weights is None:
+        return "dis"
+    return "raft" if benchmark.startswith("sintel") else "sea-raft"
+
+
 def pred_depth_files(out_dir) -> list[Path]:
     out_dir = Path(out_dir)
     files = sorted(p for p in out_dir.glob("frame_*.npy") if _FRAME_RE.search(p.name))
