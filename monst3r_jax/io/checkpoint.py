@@ -80,13 +80,14 @@ def _state_dict_from_pth(obj: Any, path: str) -> tuple[dict[str, np.ndarray], di
 
 def read_checkpoint(source: str | os.PathLike, *, revision: str | None = None,
                     cache_dir: str | os.PathLike | None = None,
-                    local_files_only: bool | None = None) -> RawCheckpoint:
+                    local_files_only: bool | None = None, mmap: bool = False) -> RawCheckpoint:
     """Read a ``.pth`` file, a ``save_pretrained`` folder, an orbax folder from ``save_model``, or a Hub
-    repo id (``org/name[@rev]``; ``revision``/``cache_dir``/``local_files_only`` go to huggingface_hub)."""
+    repo id (``org/name[@rev]``; ``revision``/``cache_dir``/``local_files_only`` go to huggingface_hub).
+    ``mmap=True``: a ``.pth``'s tensors are read-only views of a memory map (``torch_pickle.load_torch_file``)."""
     s = os.fspath(source)
     p = Path(s)
     if p.is_file():
-        sd, kwargs = _state_dict_from_pth(load_torch_file(p), s)
+        sd, kwargs = _state_dict_from_pth(load_torch_file(p, mmap=mmap), s)
         return RawCheckpoint(sd, kwargs, "pth", s)
     if _is_orbax_folder(p):
         return _read_orbax(p)
@@ -111,11 +112,15 @@ def _model_class():
 
 
 def _convert(state_dict: dict[str, np.ndarray], config: ModelConfig, source: str) -> Any:
-    """torch names -> Flax params; resolves aliases / fills dec_blocks2 like the official loader."""
+    """torch names -> Flax params; resolves aliases / fills dec_blocks2 like the official loader. Empties
+    ``state_dict`` as it goes and drops each memory-mapped source tensor's pages once converted, so the process
+    holds the params plus the tensor being converted (full size: peak RSS 6656 -> 2365 MiB for 2170 MiB of
+    params, `python benchmarks/load_model.py`)."""
     from monst3r_jax.io.convert import ConversionError, torch_to_flax
+    from monst3r_jax.io.torch_pickle import release_pages
 
     try:
-        return torch_to_flax(state_dict, config)
+        return torch_to_flax(state_dict, config, consume=True, release=release_pages)
     except ConversionError as e:
         raise CheckpointError(f"{source}: {e}") from None
 
@@ -140,7 +145,7 @@ def load_model(source: str | os.PathLike, dtype: str = "float32", inference: boo
     fields (e.g. ``scan=False``). ``inference`` selects the official demo rewriting (see module doc); an
     orbax folder keeps the config it was saved with.
     """
-    raw = read_checkpoint(source)
+    raw = read_checkpoint(source, mmap=True)
     if raw.kind == "orbax":
         config = ModelConfig.from_dict(raw.model_kwargs).replace(dtype=dtype, **config_overrides)
         model = _model_class()(config)
@@ -149,7 +154,9 @@ def load_model(source: str | os.PathLike, dtype: str = "float32", inference: boo
     config = config_from_checkpoint(raw.model_kwargs, raw.state_dict, inference=inference)
     config = config.replace(dtype=dtype, **config_overrides)
     model = _model_class()(config)
-    params = _convert(raw.state_dict, config, raw.source)
+    state_dict, src = raw.state_dict, raw.source
+    del raw  # _convert empties the state_dict: nothing else may hold its tensors
+    params = _convert(state_dict, config, src)
     return model, params
 
 

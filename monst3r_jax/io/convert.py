@@ -19,6 +19,7 @@ Layouts: Linear (out,in) -> kernel (in,out); Conv OIHW -> HWIO; ConvTranspose (i
 
 from __future__ import annotations
 
+import collections
 import re
 
 import numpy as np
@@ -146,9 +147,33 @@ def _set(tree: dict, path: tuple, value):
     tree[path[-1]] = value
 
 
-def torch_to_flax(state_dict: dict, cfg: ModelConfig) -> dict:
-    """Flat torch state_dict (numpy-convertible values) -> nested Flax params (float32 numpy)."""
+def _flax_shape(kind: str, shape: tuple) -> tuple:
+    return _TO_FLAX[kind](np.broadcast_to(np.float32(0), shape)).shape  # a zero-stride view: no memory
+
+
+def _stack_lengths(spec: dict) -> dict[tuple, int]:
+    """Flax path of each stacked parameter (layer marker removed) -> number of layers."""
+    out: dict[tuple, int] = {}
+    for path, _, _ in spec.values():
+        marks = [j for j, q in enumerate(path) if isinstance(q, tuple)]
+        if marks:
+            key = path[:marks[0]] + path[marks[0] + 1:]
+            out[key] = max(out.get(key, 0), path[marks[0]][1] + 1)
+    return out
+
+
+def torch_to_flax(state_dict: dict, cfg: ModelConfig, consume: bool = False, release=None) -> dict:
+    """Flat torch state_dict (numpy-convertible values) -> nested Flax params (float32 numpy).
+
+    Streaming: every Flax array is allocated once at its final shape (stacked layers included) and each torch
+    tensor is transposed/cast straight into it, so the conversion holds the params plus the source.
+    ``consume=True`` empties ``state_dict`` as it goes (each source tensor is dropped once converted);
+    ``release(array)`` is called on each source tensor after its conversion (``torch_pickle.release_pages``
+    for a memory-mapped checkpoint), so with both the process holds the params plus one tensor.
+    """
     sd = normalize_state_dict(state_dict)
+    if consume:
+        state_dict.clear()
     spec = torch_spec(cfg)
     unknown = sorted(set(sd) - set(spec))
     missing = sorted(set(spec) - set(sd))
@@ -156,22 +181,31 @@ def torch_to_flax(state_dict: dict, cfg: ModelConfig) -> dict:
         raise ConversionError(
             f"state_dict does not match the configured architecture: {len(missing)} missing keys "
             f"{_preview(missing)}; {len(unknown)} unknown keys {_preview(unknown)}")
-    stacks: dict = {}
+    for name, (_, _, shape) in spec.items():  # every shape checked before anything is allocated
+        if tuple(np.shape(sd[name])) != tuple(shape):
+            raise ConversionError(f"{name}: checkpoint shape {tuple(np.shape(sd[name]))} != expected {tuple(shape)}")
+    layers = _stack_lengths(spec)
     params: dict = {}
+    stacks: dict = {}
+    uses = collections.Counter(id(v) for v in sd.values())  # dec_blocks2 filled from dec_blocks shares arrays
     for name, (path, kind, shape) in spec.items():
-        w = np.asarray(sd[name])
-        if tuple(w.shape) != tuple(shape):
-            raise ConversionError(f"{name}: checkpoint shape {tuple(w.shape)} != expected {tuple(shape)}")
-        w = np.ascontiguousarray(_TO_FLAX[kind](w.astype(np.float32)))
+        w = sd.pop(name) if consume else sd[name]
         marks = [j for j, q in enumerate(path) if isinstance(q, tuple)]
         if marks:
             j = marks[0]
             key = path[:j] + path[j + 1:]
-            stacks.setdefault(key, {})[path[j][1]] = w
+            if key not in stacks:
+                stacks[key] = np.empty((layers[key],) + _flax_shape(kind, shape), np.float32)
+                _set(params, key, stacks[key])
+            dest = stacks[key][path[j][1]]
         else:
-            _set(params, path, w)
-    for key, layers in stacks.items():
-        _set(params, key, np.stack([layers[i] for i in range(len(layers))]))
+            dest = np.empty(_flax_shape(kind, shape), np.float32)
+            _set(params, path, dest)
+        np.copyto(dest, _TO_FLAX[kind](np.asarray(w)), casting="unsafe")
+        uses[id(w)] -= 1
+        if release is not None and uses[id(w)] == 0:
+            release(w)
+        del w
     return params
 
 

@@ -19,16 +19,21 @@ import _compat_pickle
 import collections
 import importlib
 import io
+import mmap as _mmap
 import os
 import pickle
+import struct
 import sys
 import zipfile
+import zlib
 from typing import Any
 
 import ml_dtypes
 import numpy as np
 
-__all__ = ["CheckpointError", "ForbiddenGlobalError", "PickledNamespace", "load_torch_file"]
+__all__ = ["CheckpointError", "ForbiddenGlobalError", "PickledNamespace", "load_torch_file", "release_pages"]
+
+_CRC_CHUNK = 1 << 26  # bytes per CRC step of a memory-mapped record (its pages are dropped after each step)
 
 
 class CheckpointError(ValueError):
@@ -273,8 +278,66 @@ def _describe_start(path: str) -> str:
     return "not a torch checkpoint (neither a zip archive nor a pickle)"
 
 
-def load_torch_file(path: str | os.PathLike) -> Any:
+def _page_range(mm: _mmap.mmap, arr: np.ndarray) -> tuple[int, int] | None:
+    """(start, length) of the whole pages of ``mm`` that ``arr``'s bytes touch, or None if it is not in ``mm``."""
+    base = np.frombuffer(mm, np.uint8).ctypes.data
+    lo = arr.ctypes.data - base
+    hi = lo + arr.nbytes
+    if lo < 0 or hi > len(mm) or arr.nbytes == 0:
+        return None
+    start = lo - lo % _mmap.PAGESIZE
+    return start, min(len(mm), hi) - start
+
+
+def release_pages(arr: np.ndarray) -> None:
+    """Drop the resident pages behind ``arr`` when it is a view of a memory-mapped checkpoint (``mmap=True``).
+
+    The mapping is read-only and file-backed, so the pages leave this process's RSS (the page cache keeps them)
+    and a later read faults them back in from the file; a no-op for any other array."""
+    base = arr
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    if isinstance(base, memoryview):  # np.frombuffer(mmap) keeps the mapping behind a memoryview
+        base = base.obj
+    if isinstance(base, _mmap.mmap) and hasattr(base, "madvise"):
+        r = _page_range(base, arr)
+        if r is not None:
+            base.madvise(_mmap.MADV_DONTNEED, *r)
+
+
+def _record_offset(fp, info: zipfile.ZipInfo, path: str, name: str) -> int:
+    """File offset of a stored member's data (after its local header)."""
+    fp.seek(info.header_offset)
+    head = fp.read(30)
+    if len(head) != 30 or head[:4] != b"PK\x03\x04":
+        raise CheckpointError(f"{path}: storage record '{name}' has no valid local header (corrupt file)")
+    name_len, extra_len = struct.unpack("<HH", head[26:30])
+    return info.header_offset + 30 + name_len + extra_len
+
+
+def _mapped_record(mm: _mmap.mmap, fp, info: zipfile.ZipInfo, path: str, name: str) -> np.ndarray:
+    """A stored record as a read-only uint8 view of the mapping, its CRC checked chunk by chunk (pages dropped
+    after each chunk, so the check never holds the record resident)."""
+    off = _record_offset(fp, info, path, name)
+    if off + info.file_size > len(mm):
+        raise CheckpointError(f"{path}: storage record '{name}' is truncated")
+    view = np.frombuffer(mm, np.uint8, count=info.file_size, offset=off)
+    crc = 0
+    for a in range(0, info.file_size, _CRC_CHUNK):
+        chunk = view[a:a + _CRC_CHUNK]
+        crc = zlib.crc32(chunk, crc)
+        release_pages(chunk)
+    if crc != info.CRC:
+        raise CheckpointError(f"{path}: storage record '{name}' fails its CRC check (corrupt file)")
+    return view
+
+
+def load_torch_file(path: str | os.PathLike, mmap: bool = False) -> Any:
     """Load a ``torch.save`` zip file into plain Python containers holding numpy arrays.
+
+    ``mmap=True``: every stored (uncompressed) little-endian record becomes a read-only view of a memory map
+    of the file instead of a copy in memory, so only what is read is resident, and :func:`release_pages` drops
+    it again (what ``load_model`` does tensor by tensor); compressed or byte-swapped records are read as usual.
 
     Raises ``CheckpointError`` (one line: file + problem) for a missing, truncated, corrupt, legacy-format
     or otherwise unreadable file, and ``ForbiddenGlobalError`` when the pickle names a global outside the
@@ -295,6 +358,10 @@ def load_torch_file(path: str | os.PathLike) -> Any:
             if byteorder not in ("little", "big"):
                 raise CheckpointError(f"{path}: unknown byteorder record {byteorder!r}")
             swap = byteorder != sys.byteorder
+            mm = None
+            if mmap and not swap:
+                with open(path, "rb") as raw:
+                    mm = _mmap.mmap(raw.fileno(), 0, access=_mmap.ACCESS_READ)
 
             def load_storage(key: str, dtype: np.dtype, numel: int) -> np.ndarray:
                 name = f"{prefix}data/{key}"
@@ -306,6 +373,8 @@ def load_torch_file(path: str | os.PathLike) -> Any:
                 if info.file_size < nbytes:
                     raise CheckpointError(f"{path}: storage record '{name}' holds {info.file_size} bytes, "
                                           f"expected {nbytes} ({numel} x {dtype})")
+                if mm is not None and info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 1:
+                    return _mapped_record(mm, zf.fp, info, path, name)[:nbytes].view(dtype)
                 buf = np.empty(nbytes, np.uint8)
                 with zf.open(info) as f:  # reads the whole record, so zipfile checks its CRC
                     got = f.readinto(memoryview(buf))
