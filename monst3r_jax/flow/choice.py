@@ -42,12 +42,15 @@ def describe_flow(name: str, weights=None) -> str:
     return f"{name} ({weights}, {FLOW_ITERS} iters)"
 
 
+_ARCH = {"sea-raft": "sea_raft", "raft": "raft_v1"}
+
+
 def _check_kind(name: str, model, weights) -> None:
     # the loaded architecture must be the one asked for (a RAFT v1 file given to --flow sea-raft is a user error)
-    kind = str(getattr(model, "kind", None) or type(model).__name__).lower().replace("_", "-")
-    is_sea = "sea" in kind
-    if is_sea != (name == "sea-raft"):
-        raise ValueError(f"--flow-weights {weights}: holds a {type(model).__name__} network, not {name}")
+    arch = getattr(getattr(model, "config", None), "arch", None)
+    if arch is not None and arch != _ARCH[name]:
+        raise ValueError(f"--flow-weights {weights}: holds a {arch} network, not {name} "
+                         f"(pass --flow {'raft' if arch == 'raft_v1' else 'sea-raft'})")
 
 
 def make_flow_backend(name: str, weights=None, batch_size: int = FLOW_BATCH, progress: bool = True,

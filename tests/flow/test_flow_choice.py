@@ -90,3 +90,14 @@ def test_align_runs_learned_flow_and_records_it(tmp_path, monkeypatch):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["flow"].startswith("raft (") and str(weights) in meta["flow"]
     assert np.isfinite(np.loadtxt(out / "pred_traj.txt")).all()
+
+
+def test_wrong_network_for_the_flow_name(shared):
+    from monst3r_jax.flow.choice import make_flow_backend
+
+    path = shared("fixtures", "flow", "sea_raft_tiny", "checkpoint.pth")
+    with pytest.raises(ValueError, match="holds a sea_raft network, not raft") as e:
+        make_flow_backend("raft", path)
+    assert "\n" not in str(e.value)
+    backend = make_flow_backend("sea-raft", path, progress=False)
+    assert backend.iters == 20 and backend.batch_size == 12

@@ -100,3 +100,27 @@ def test_backend_sharded_over_two_devices(tmp_path):
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert float(r.stdout.split()[-1]) <= 1e-5  # same tolerance as the single-device test
+
+
+def test_backend_equals_per_pair_on_tiny_sea_raft(shared):
+    # the fixture network at 129x131 (padded inside to 136x136), 3 distinct directed pairs in batches of 2
+    from monst3r_jax.flow import load_flow_model
+
+    model, variables = load_flow_model(shared("fixtures", "flow", "sea_raft_tiny", "checkpoint.pth"))
+    rng = np.random.default_rng(3)
+    base = rng.integers(0, 256, size=(150, 160, 3)).astype(np.float32)
+    import scipy.ndimage as ndi
+
+    base = ndi.gaussian_filter(base, (3, 3, 0))
+    base = (255 * (base - base.min()) / (base.max() - base.min())).astype(np.uint8)
+    images = np.stack([base[k:k + 129, 2 * k:2 * k + 131] for k in range(3)])
+    edges = np.array([[0, 1], [1, 2]])
+    fij, fji = RAFTFlow(model, variables, iters=4, batch_size=2, progress=False)(images, edges)
+    one = jax.jit(lambda v, a, b: model.apply(v, a, b, iters=4))
+    for e, (i, j) in enumerate(edges):
+        for a, b, got in ((i, j, fij[e]), (j, i, fji[e])):
+            ref = np.moveaxis(np.asarray(one(variables, images[a:a + 1].astype(np.float32),
+                                             images[b:b + 1].astype(np.float32))[0]), -1, 0)
+            # batch 2 vs batch 1 reassociates float32 sums; the fixture README's float32 floor at 4 iterations is
+            # ~1e-6 of max|flow| and its bound for a faithful port 1e-4 of max|flow|: use that bound
+            assert np.abs(got - ref).max() <= 1e-4 * np.abs(ref).max() and np.abs(ref).max() > 1.0
