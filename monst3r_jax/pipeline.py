@@ -3,7 +3,8 @@
 ``reconstruct(frames_or_path, model, params, config)`` is the Python API behind
 ``monst3r-jax reconstruct``. Modes:
 
-* ``optimize`` (default): the demo's swinstride-5-noncyclic graph, symmetrised; DIS flow; self
+* ``optimize`` (default): the demo's swinstride-5-noncyclic graph, symmetrised; DIS flow (or SEA-RAFT / RAFT v1
+  with ``flow`` and ``flow_weights``, as the official); self
   dynamic masks; MST init; global alignment (``solver`` 'lm' by default, 'adam' for the paper's loop).
   Two frames use the PairViewer instead, as the official demo does.
 * ``feedforward``: pairs to the middle frame (oneref_mid), no optimisation. Unlike the official

@@ -54,9 +54,13 @@ def _check_kind(name: str, model, weights) -> None:
 
 
 def make_flow_backend(name: str, weights=None, batch_size: int = FLOW_BATCH, progress: bool = True,
-                      dtype: str = "float32"):
+                      dtype: str = "float32", float16: bool = True):
     """The backend for ``--flow NAME``: None for ``dis`` (the alignment's own DIS path, run beside the
-    PairViewer), else a ``RAFTFlow`` over the network loaded from ``weights``."""
+    PairViewer), else a ``RAFTFlow`` over the network loaded from ``weights``.
+
+    float16: store the flows rounded to float16, as the DIS path does (65 frames at 512x288: 0.7 instead of
+    1.4 GB for both directions of 600 edges); the rounding, <= 2^-11 of |flow| (0.03 px at 64 px), is far below
+    the flow loss threshold (20-25 px) and the networks' own error."""
     check_flow_choice(name, weights)
     if name == "dis":
         return None
@@ -65,4 +69,5 @@ def make_flow_backend(name: str, weights=None, batch_size: int = FLOW_BATCH, pro
 
     model, variables = load_flow_model(os.fspath(weights), dtype=dtype)
     _check_kind(name, model, weights)
-    return RAFTFlow(model, variables, iters=FLOW_ITERS, batch_size=batch_size, progress=progress, name=name)
+    return RAFTFlow(model, variables, iters=FLOW_ITERS, batch_size=batch_size, float16=float16, progress=progress,
+                    name=name)
