@@ -6,8 +6,9 @@
 * each distinct directed pair once (with symmetrised edges, edge e + E/2 is the reverse of e, so half of the
   official calls repeat), in fixed-size batches of ``batch_size`` pairs, the last one padded by repeating its
   leading pairs: one compile per (image size, batch size);
-* the frames are sent to the device once as uint8 and gathered and cast to float32 (0..255, exact) inside the
-  jitted program, so a batch costs two index vectors of host->device traffic;
+* each batch's frames go to the device as uint8 (4x less traffic than float32) and are cast to float32
+  (0..255, exact) inside the jitted program, so the program's shapes are (batch, H, W) only: one compile per
+  image size and batch size, whatever the clip length;
 * the next batch is dispatched before the previous result is copied out, so the host copy overlaps the compute
   and the Python thread only waits (the GIL is released while XLA runs); at most two batches are alive, so
   memory is bounded by the batch size, not by the clip;
@@ -47,12 +48,10 @@ def directed_tasks(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=16)
 def _program(model: Any, iters: int, float16: bool, ndev: int):
-    """jit of (variables, frames (N, H, W, 3) uint8, src (B,), dst (B,)) -> (B, 2, H, W) flows."""
+    """jit of (variables, img1 (B, H, W, 3) uint8, img2) -> (B, 2, H, W) flows."""
 
-    def fwd(variables, frames, src, dst):
-        x1 = jnp.take(frames, src, axis=0).astype(jnp.float32)
-        x2 = jnp.take(frames, dst, axis=0).astype(jnp.float32)
-        flow = model.apply(variables, x1, x2, iters=iters)
+    def fwd(variables, img1, img2):
+        flow = model.apply(variables, img1.astype(jnp.float32), img2.astype(jnp.float32), iters=iters)
         flow = jnp.moveaxis(flow.astype(jnp.float32), -1, 1)
         return flow.astype(jnp.float16) if float16 else flow
 
@@ -60,7 +59,7 @@ def _program(model: Any, iters: int, float16: bool, ndev: int):
         return jax.jit(fwd), None, None
     mesh = Mesh(np.array(jax.local_devices()[:ndev]), ("data",))
     data, repl = NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
-    return jax.jit(fwd, in_shardings=(repl, repl, data, data), out_shardings=data), data, repl
+    return jax.jit(fwd, in_shardings=(repl, data, data), out_shardings=data), data, repl
 
 
 class RAFTFlow:
@@ -94,15 +93,12 @@ class RAFTFlow:
         if E == 0:
             return out[:0], out[:0]
         tasks, slot = directed_tasks(edges)
-        used, tasks = np.unique(tasks, return_inverse=True)  # only the frames some edge uses go to the device
-        tasks = tasks.reshape(-1, 2).astype(np.int32)
         ndev = jax.local_device_count()
         bs = max(ndev, math.ceil(min(self.batch_size, len(tasks)) / ndev) * ndev)
         fn, data_sh, repl_sh = _program(self.model, self.iters, self.float16, ndev)
         put_repl = (lambda x: jax.device_put(x, repl_sh)) if repl_sh is not None else jnp.asarray
         put_data = (lambda x: jax.device_put(x, data_sh)) if data_sh is not None else jnp.asarray
         variables = put_repl(self.variables) if repl_sh is not None else self.variables
-        frames = put_repl(np.ascontiguousarray(images[used]))
         rows_of = np.argsort(slot, kind="stable")  # output rows grouped by task
         bounds = np.searchsorted(slot[rows_of], np.arange(len(tasks) + 1))
 
@@ -117,7 +113,7 @@ class RAFTFlow:
             idx = np.arange(t0, min(t0 + bs, len(tasks)))
             n_real = len(idx)
             idx = np.resize(idx, bs)  # the last batch padded by repeating its leading pairs
-            res = fn(variables, frames, put_data(tasks[idx, 0]), put_data(tasks[idx, 1]))
+            res = fn(variables, put_data(images[tasks[idx, 0]]), put_data(images[tasks[idx, 1]]))
             if pending is not None:
                 store(*pending)
             pending = (t0, n_real, res)

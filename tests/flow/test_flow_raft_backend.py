@@ -124,3 +124,14 @@ def test_backend_equals_per_pair_on_tiny_sea_raft(shared):
             # batch 2 vs batch 1 reassociates float32 sums; the fixture README's float32 floor at 4 iterations is
             # ~1e-6 of max|flow| and its bound for a faithful port 1e-4 of max|flow|: use that bound
             assert np.abs(got - ref).max() <= 1e-4 * np.abs(ref).max() and np.abs(ref).max() > 1.0
+
+
+def test_one_compile_per_image_and_batch_size():
+    # clips of different lengths (and edge counts) with the same frame size share one program
+    from monst3r_jax.flow.raft_backend import _program
+
+    images, model, variables = _setup(n=5)
+    backend = RAFTFlow(model, variables, iters=2, batch_size=2, progress=False)
+    backend(images, np.array([[0, 1], [2, 4], [3, 4]]))
+    backend(images[:3], np.array([[0, 2]]))
+    assert _program(model, 2, False, jax.local_device_count())[0]._cache_size() == 1
