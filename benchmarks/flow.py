@@ -51,11 +51,11 @@ def _peak_mib() -> float:
 
 def checkpoint(variant: str, cache: Path) -> Path:
     """Orbax folder of a random-init real-size network (written once)."""
-    from monst3r_jax.flow import flow_config, init_flow_model, save_flow_model
+    from monst3r_jax.flow import flow_variant, init_flow_model, save_flow_model
 
     folder = cache / variant
     if not (folder / "flow_config.json").is_file():
-        model, variables = init_flow_model(flow_config(variant), seed=0)
+        model, variables = init_flow_model(flow_variant(variant), seed=0)
         save_flow_model(folder, model, variables, overwrite=True)
     return folder
 
