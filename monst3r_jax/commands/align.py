@@ -12,6 +12,7 @@ from monst3r_jax.commands.common import (
     positive_int,
     ratio,
 )
+from monst3r_jax.commands.flow_args import add_flow_arguments, check_flow_arguments, flow_for_pairs
 
 
 def add_parser(sub):
@@ -42,6 +43,7 @@ def add_parser(sub):
     p.add_argument("--prev-output", default=None,
                    help="continue a previous output folder: its last int(size*overlap) frames are the first frames "
                         "of --pairs and stay frozen (implies --window-wise)")
+    add_flow_arguments(p, when="when the pairs file holds no flows")
     p.add_argument("--tum-standard", action="store_true", help="pred_traj.txt quaternions scalar-last")
     p.add_argument("--sam2-weights", default=None,
                    help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
@@ -93,10 +95,12 @@ def run(args) -> int:
     t0 = time.perf_counter()
     con = Console.of(args)
     _check(args)
+    check_flow_arguments(args)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     pairs = load_pairs(args.pairs)
+    flow_backend, flow = flow_for_pairs(args, pairs.flow_ij is not None, args.flow_loss_weight > 0)
     con.start("align", {"frames": pairs.n_frames, "size": "x".join(map(str, pairs.hw)), "pairs": pairs.n_edges,
-                        "solver": args.solver or ("adam" if args.parity else "lm")})
+                        "solver": args.solver or ("adam" if args.parity else "lm"), "flow": flow})
     cfg = AlignConfig(niter=args.niter, schedule=args.schedule, lr=args.lr, flow_loss_weight=args.flow_loss_weight,
                       translation_weight=args.translation_weight,
                       temporal_smoothing_weight=args.temporal_smoothing_weight, chunk_size=args.chunk_size,
@@ -106,16 +110,17 @@ def run(args) -> int:
         from monst3r_jax.align.window import global_align_windowed
 
         res = global_align_windowed(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
-                                    prev_output=args.prev_output)
+                                    prev_output=args.prev_output, flow_backend=flow_backend)
     else:
         res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
-                           mask_refiner=refiner)
+                           mask_refiner=refiner, flow_backend=flow_backend)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
     rec = Reconstruction(images=images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, args.parity),
                          pts3d=res.pts3d,
-                         meta={"pairs": n_edges, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
+                         meta={"pairs": n_edges, "flow": flow,
+                               **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
                                "final objective": f"{res.losses['total']:.6g}"})
     rec.meta["peak RSS (MB)"] = f"{peak_rss_mb():.0f}"
     write_result(args, con, rec, {"frames": n_frames, "input": str(args.pairs), "command": command_line(),

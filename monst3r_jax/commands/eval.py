@@ -28,6 +28,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from monst3r_jax.commands.common import nonneg_int, positive_int
+from monst3r_jax.commands.flow_args import add_flow_arguments
 
 # = sorted(monst3r_jax.eval.benchmarks.BENCHMARKS) + synthetic (kept literal so that building the CLI parser
 # does not import numpy/scipy; a test checks they agree)
@@ -59,6 +60,9 @@ def add_parser(sub):
     p.add_argument("--niter", type=nonneg_int, default=300, help="Adam iterations (also sets the flow-term start)")
     p.add_argument("--lm-iters", type=positive_int, default=None, help="cap on LM iterations")
     p.add_argument("--batch-size", type=positive_int, default=16, help="network batch size (pairs per call)")
+    add_flow_arguments(p, default=None,
+                       when="default: dis, or with --flow-weights the official protocol's network: raft (RAFT v1, "
+                            "raft-sintel.pth) on the Sintel benchmarks, sea-raft elsewhere")
     p.add_argument("--overwrite", action="store_true", help="recompute metrics even if metrics.json exists")
     p.add_argument("--official-quat-quirk", action="store_true",
                    help="TUM/Bonn: misread GT quaternions as the official code does (changes RPE only)")
@@ -128,7 +132,7 @@ class _NetworkReconstructor:
                             translation_weight=run.get("translation_weight", 1.0))
         cfg = PipelineConfig(size=a.size, num_frames=len(images), scene_graph=run.get("scene_graph",
                              "swinstride-5-noncyclic"), batch_size=a.batch_size, solver=a.solver, align=align,
-                             lm_iters=a.lm_iters, progress=False)
+                             lm_iters=a.lm_iters, progress=False, flow=_flow(a), flow_weights=a.flow_weights)
         rec = reconstruct(frames, model, params, cfg)
         write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
 
@@ -153,9 +157,18 @@ class _NetworkReconstructor:
             np.save(tmp, depth)
 
 
+def _flow(args) -> str:
+    from monst3r_jax.eval.runner import protocol_flow
+
+    return protocol_flow(args.benchmark, getattr(args, "flow", None), getattr(args, "flow_weights", None))
+
+
 def _settings(args, **extra) -> dict:
+    # the flow only when learned: metrics.json of earlier (DIS) runs keep matching
+    flow = _flow(args)
+    learned = {"flow": flow, "flow_weights": str(args.flow_weights)} if flow != "dis" else {}
     return {"frames": args.frames, "solver": args.solver or "lm", "niter": args.niter, "lm_iters": args.lm_iters,
-            **extra}
+            **learned, **extra}
 
 
 def _synthetic_items(args, out: Path):
@@ -235,8 +248,12 @@ def run(args) -> int:
     from monst3r_jax.cli import UserError
     from monst3r_jax.eval.runner import evaluate_sequences
     from monst3r_jax.eval.table import write_table
+    from monst3r_jax.flow.choice import check_flow_choice
     from monst3r_jax.outputs import check_writable_parent, refuse_overlap
 
+    check_flow_choice(_flow(args), args.flow_weights)
+    if args.benchmark == "synthetic" and _flow(args) != "dis":
+        raise UserError("--benchmark synthetic aligns with DIS flow, as the official bench run did: drop --flow")
     out = Path(args.output)
     if not Path(args.data).is_dir():
         raise UserError(f"--data {args.data}: no such folder")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 
 from monst3r_jax.commands.common import add_feedback_flags, nonneg_int, positive_float, positive_int
+from monst3r_jax.commands.flow_args import add_flow_arguments
 
 WEIGHT_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
 
@@ -37,6 +38,7 @@ def add_parser(sub):
     p.add_argument("--parity", action="store_true", help="official quirks (see monst3r_jax.align.api)")
     p.add_argument("--niter", type=nonneg_int, default=300,
                    help="Adam iterations (also sets when the flow term starts) (default 300)")
+    add_flow_arguments(p)
     p.add_argument("--save-pairs", default=None,
                    help="also write the network's pair predictions to this .npz (re-run `align` on it)")
     p.add_argument("--tum-standard", action="store_true", help="pred_traj.txt quaternions scalar-last (x y z w)")
@@ -111,7 +113,8 @@ def run(args) -> int:
 
     cfg = PipelineConfig(size=args.size, fps=args.fps or 0.0, num_frames=args.num_frames, mode=args.mode,
                          scene_graph=args.scene_graph, batch_size=args.batch_size, solver=args.solver,
-                         parity=args.parity, align=AlignConfig(niter=args.niter), progress=con.progress)
+                         parity=args.parity, align=AlignConfig(niter=args.niter), progress=con.progress,
+                         flow=args.flow, flow_weights=args.flow_weights)
     frames = load_frames(args.input, size=cfg.size, fps=cfg.fps, num_frames=cfg.num_frames)
     t_load = time.perf_counter() - t0
     n, h, w = frames.images.shape[:3]
