@@ -23,6 +23,7 @@ import numpy as np
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.graph import make_pairs
 from monst3r_jax.align.pairs_io import PairsData
+from monst3r_jax.flow.choice import check_flow_choice, describe_flow, make_flow_backend
 from monst3r_jax.images import Frames, InputError, load_frames
 from monst3r_jax.outputs import Reconstruction
 from monst3r_jax.utils import peak_rss_mb
@@ -45,8 +46,6 @@ class PipelineConfig:
     flow_weights: str | None = None  # checkpoint of the learned flow ('sea-raft' / 'raft')
 
     def __post_init__(self):
-        from monst3r_jax.flow.choice import check_flow_choice
-
         if self.mode not in ("optimize", "feedforward"):
             raise ValueError(f"mode must be 'optimize' or 'feedforward', got {self.mode!r}")
         check_flow_choice(self.flow, self.flow_weights)
@@ -139,7 +138,6 @@ def output_masks(res, parity: bool) -> np.ndarray:
 
 
 def _flow_meta(pairs: PairsData, cfg: PipelineConfig) -> str:
-    from monst3r_jax.flow.choice import describe_flow
 
     if pairs.n_frames == 2 or cfg.align.flow_loss_weight <= 0:
         return "none (no flow term)"
@@ -154,7 +152,6 @@ def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfi
     ``flow_backend``: a loaded backend for ``cfg.flow`` (default: built here from ``cfg.flow`` /
     ``cfg.flow_weights``; None = DIS)."""
     from monst3r_jax.align.api import global_align
-    from monst3r_jax.flow.choice import make_flow_backend
 
     if pairs.n_frames == 2:
         return _pair_viewer_reconstruction(pairs)
@@ -185,7 +182,6 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
     else:
         edges = make_pairs(n, _graph(config, n), symmetrize=True)
         if n > 2 and config.align.flow_loss_weight > 0 and config.flow != "dis":
-            from monst3r_jax.flow.choice import make_flow_backend
 
             # loaded before the network stage: a wrong flow checkpoint fails in seconds, not after it
             t = time.perf_counter()

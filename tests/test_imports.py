@@ -43,6 +43,8 @@ LATE_ALLOWED = {
     ("monst3r_jax.outputs", "monst3r_jax"): "the version string, read when the run record is written",
     ("monst3r_jax.report", "monst3r_jax.eval.pose"): "scipy loads only when a ground truth is drawn",
     # flow and SAM2 backends: the Flax model of the configured backend loads only when it is built
+    ("monst3r_jax.flow.choice", "monst3r_jax.flow"): "the flow checkpoint loads only when a learned flow is built",
+    ("monst3r_jax.flow.choice", "monst3r_jax.flow.raft_backend"): "the RAFT backend loads only when it is built",
     ("monst3r_jax.flow.flow_load", "monst3r_jax.atomic"): "only the weight conversion writes files",
     ("monst3r_jax.flow.flow_load", "monst3r_jax.io.hf"): "the Hub client loads only for repo ids",
     ("monst3r_jax.flow.flow_params", "monst3r_jax.flow.raft_v1"): "the RAFT model loads only for its config",

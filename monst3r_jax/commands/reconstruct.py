@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 
 from monst3r_jax.commands.common import add_feedback_flags, nonneg_int, positive_float, positive_int
-from monst3r_jax.commands.flow_args import add_flow_arguments
+from monst3r_jax.commands.flow_args import add_flow_arguments, check_flow_arguments
 
 WEIGHT_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
 
@@ -106,6 +106,7 @@ def run(args) -> int:
     from monst3r_jax.images import load_frames
 
     con = Console.of(args)
+    check_flow_arguments(args)  # flag combinations first: nothing is read or loaded before them
     _check(args)
     t0 = time.perf_counter()
     from monst3r_jax.align.graph import make_pairs

@@ -25,7 +25,7 @@ from monst3r_jax.atomic import atomic_dir, refuse_non_empty
 from monst3r_jax.config import ModelConfig
 from monst3r_jax.io import hf
 from monst3r_jax.io.model_kwargs import config_from_checkpoint, parse_constructor_string
-from monst3r_jax.io.torch_pickle import CheckpointError, PickledNamespace, load_torch_file
+from monst3r_jax.io.torch_pickle import CheckpointError, PickledNamespace, load_torch_file, release_pages
 
 __all__ = ["CONFIG_FILE", "CheckpointError", "RawCheckpoint", "config_from_checkpoint",
            "load_model", "parse_constructor_string", "read_checkpoint", "save_model"]
@@ -117,7 +117,6 @@ def _convert(state_dict: dict[str, np.ndarray], config: ModelConfig, source: str
     holds the params plus the tensor being converted (full size: peak RSS 6656 -> 2365 MiB for 2170 MiB of
     params, `python benchmarks/load_model.py`)."""
     from monst3r_jax.io.convert import ConversionError, torch_to_flax
-    from monst3r_jax.io.torch_pickle import release_pages
 
     try:
         return torch_to_flax(state_dict, config, consume=True, release=release_pages)
