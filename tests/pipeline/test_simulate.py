@@ -44,3 +44,25 @@ def test_noise_changes_points_and_conf_tracks_it():
     # confidences are lower where the error is large (outliers)
     big = rel_err > np.quantile(rel_err, 0.99)
     assert p["conf1"][0][big].mean() < p["conf1"][0][~big].mean()
+
+
+def test_bench_error_model_reproduces_the_shared_bench(shared):
+    """The bench model's parameters and decoded views match two stored room_orbit edges bit for bit
+    (pred.npz md5s: the README says a decoder following its steps is exact in float64)."""
+    import hashlib
+
+    from monst3r_jax.simulate import bench_decode_view, bench_pair_params
+
+    scene = shared("bench", "scenes", "room_orbit")
+    gt, pr = np.load(scene / "gt.npz"), np.load(scene / "pred.npz")
+    for r in (5, 100):
+        i, j = (int(x) for x in pr["edges"][r])
+        d_i = gt["depth"][i].astype(np.float64)
+        p = bench_pair_params(int(pr["scene_seed"]), i, j, d_i, gt["c2w"][i], gt["c2w"][j])
+        for key in ("G", "C", "sz", "sxy", "p_out", "A", "seed", "scale"):
+            np.testing.assert_allclose(p[key], pr[key][r], rtol=1e-12, atol=0, err_msg=key)
+        out = []
+        for k, v in ((0, i), (1, j)):
+            out += bench_decode_view(gt["depth"][v], gt["dynamic_mask"][v], float(pr["focal"]), p, k)
+        md5 = [hashlib.md5(np.ascontiguousarray(a).tobytes()).hexdigest() for a in out]
+        assert md5 == list(pr["checksum_md5"][r]), f"edge {(i, j)}"
