@@ -109,7 +109,8 @@ def run_align(name, pairs_path, gt, state_dir) -> dict:
     finally:
         api._global_mask_update, masks_mod.pair_geometries = orig_update, orig_geo
     row = dict(masks=prf(res.dynamic_masks, gt["dynamic_mask"]), self_masks=prf(res.init_dynamic_masks,
-               gt["dynamic_mask"]), wall_s=round(wall, 1), **geometry_metrics(res.c2w, res.depths, gt))
+               gt["dynamic_mask"]), wall_s=round(wall, 1), stages={k: round(v, 1) for k, v in res.timings.items()},
+               **geometry_metrics(res.c2w, res.depths, gt))
     if state_dir:
         g = seen.get("geometry")
         np.savez(pathlib.Path(state_dir) / f"{name}.npz", c2w=seen["c2w"], K=seen["K"], depths=seen["depths"],

@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["masked_median", "masked_median_nonneg"]
+__all__ = ["masked_median", "masked_median_nonneg", "masked_quantile_nonneg"]
 
 _MODES = ("lower", "mean")
 
@@ -66,3 +66,16 @@ def masked_median_nonneg(x, valid, mode: str = "mean"):
     lo = _kth_nonneg(bits, (n - 1) // 2)
     m = lo if mode == "lower" else 0.5 * (lo + _kth_nonneg(bits, n // 2))
     return jnp.where(n > 0, m, jnp.nan)
+
+
+def masked_quantile_nonneg(x, valid, q: float):
+    """The ``floor(q (n - 1))``-th smallest of the n valid values of non-negative float32 x (the lower order
+    statistic of quantile q; NaN when nothing is valid); exact, by the same bisection as the median."""
+    if not 0.0 <= q <= 1.0:
+        raise ValueError(f"quantile must be in [0, 1], got {q}")
+    x = jnp.asarray(x).astype(jnp.float32)
+    valid = jnp.asarray(valid, bool) & ~jnp.isnan(x)
+    bits = jax.lax.bitcast_convert_type(jnp.where(valid, jnp.abs(x), jnp.nan), jnp.int32)
+    n = jnp.sum(valid)
+    k = jnp.floor(q * (n - 1).astype(jnp.float32)).astype(jnp.int32)
+    return jnp.where(n > 0, _kth_nonneg(bits, jnp.maximum(k, 0)), jnp.nan)

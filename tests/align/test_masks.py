@@ -9,7 +9,10 @@ from monst3r_jax.align.masks import GlobalMaskConfig, directed_maps, mask_iou, u
 H, W, F, Z, TX = 48, 64, 50.0, 5.0, 0.5
 S = F * TX / Z  # static disparity: camera 1 is TX to the right of camera 0 -> static flow 0->1 is (-S, 0)
 ROWS, COLS = slice(14, 30), slice(20, 36)  # the object in frame 0
-CFG = GlobalMaskConfig(chunk=2)  # one compilation shared by the synthetic tests (2 frames, 1 forward edge)
+# one compilation shared by the synthetic tests (2 frames, 1 forward edge); vote 0.5: one map per frame, so the
+# score is 0 or 1 before the 5x5 filter, and the analytic claims below are about a majority (0.6 would erode
+# every object by its 1-px rim: 15 of 25 neighbours)
+CFG = GlobalMaskConfig(chunk=2, vote=0.5)
 
 
 def _cams(n=2):
@@ -19,7 +22,7 @@ def _cams(n=2):
     return c2w, np.broadcast_to(K, (n, 3, 3)).copy()
 
 
-def _scene(d_px=0.0, depth_scale=1.0):
+def _scene(d_px=0.0, depth_scale=1.0, rows=ROWS, cols=COLS):
     """Fronto-parallel wall at depth Z seen by two cameras; an object moves by d_px (x) on top of the camera
     motion (flow cue) and/or has depth_scale x its depth in frame 1 (motion along the ray: depth cue).
 
@@ -31,14 +34,14 @@ def _scene(d_px=0.0, depth_scale=1.0):
     fij = np.zeros((2, 2, H, W), np.float32)
     fji = np.zeros((2, 2, H, W), np.float32)
     fij[0, 0], fji[0, 0] = -S, S
-    fij[0, 0][ROWS, COLS] = -S + d_px
-    cols1 = slice(COLS.start + shift, COLS.stop + shift)
-    fji[0, 0][ROWS, cols1] = S - d_px
+    fij[0, 0][rows, cols] = -S + d_px
+    cols1 = slice(cols.start + shift, cols.stop + shift)
+    fji[0, 0][rows, cols1] = S - d_px
     D = np.full((2, H, W), Z, np.float32)
-    D[1][ROWS, cols1] = Z * depth_scale
+    D[1][rows, cols1] = Z * depth_scale
     obj = np.zeros((2, H, W), bool)
-    obj[0][ROWS, COLS] = True
-    obj[1][ROWS, cols1] = True
+    obj[0][rows, cols] = True
+    obj[1][rows, cols1] = True
     # symmetrised layout: edge 1 = (1, 0), flows swapped
     fij[1], fji[1] = fji[0], fij[0]
     return D, fij, fji, np.array([[0, 1], [1, 0]]), obj
@@ -66,6 +69,32 @@ def test_flow_cue_flags_the_moving_object():
     np.testing.assert_array_equal(g.n_valid[0] == 1, expect)
 
 
+def test_an_object_over_half_the_valid_pixels_is_still_flagged():
+    """A 40 x 40 object (52 % of frame 0, 62 % of its valid pixels; ~38 % are valid static pixels): the median
+    residual is the object's own 6 px, so a median scale puts the threshold at 24 px and misses it; the 0.25
+    quantile is a static pixel's 0 px, floored to 0.5 px, and the 2 px threshold finds it."""
+    c2w, K = _cams()
+    D, fij, fji, edges, obj = _scene(d_px=6.0, rows=slice(4, 44), cols=slice(16, 56))
+    g = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
+    assert CFG.scale_quantile == 0.25
+    assert mask_iou(g.global_masks[0], obj[0]) > 0.9
+    med_cfg = GlobalMaskConfig(chunk=2, vote=0.5, scale_quantile=0.5)
+    median = update_masks_global(c2w, K, D, fij, fji, edges, cfg=med_cfg)
+    assert not median.global_masks[0].any()
+
+
+def test_a_map_whose_flow_failed_does_not_vote():
+    """Flows 8 px off everywhere (forward-backward consistent, like DIS dragged by a large mover): the map's flow
+    scale 8 px > max_flow_scale 5 px, so no pixel counts as measured by it."""
+    c2w, K = _cams()
+    D, fij, fji, edges, _ = _scene(d_px=0.0)
+    ok = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
+    g = update_masks_global(c2w, K, D, fij + np.float32(8.0) * np.array([1, 0], np.float32)[None, :, None, None],
+                            fji - np.float32(8.0) * np.array([1, 0], np.float32)[None, :, None, None], edges, cfg=CFG)
+    assert ok.n_valid.sum() > 0.8 * 2 * H * W and not ok.global_masks.any()
+    assert g.n_valid.sum() == 0 and not g.global_masks.any()
+
+
 def test_small_motion_and_static_scene_stay_static():
     c2w, K = _cams()
     D, fij, fji, edges, _ = _scene(d_px=1.0)  # 1 px < 2 px threshold
@@ -90,7 +119,7 @@ def test_union_with_initial_masks_and_chunking():
     # the pair twice (still the symmetric layout): 2 chunks of 1 edge vs 1 chunk of 2, same fractions as once
     e2 = np.array([[0, 1], [0, 1], [1, 0], [1, 0]])
     f2ij, f2ji = fij[[0, 0, 1, 1]], fji[[0, 0, 1, 1]]
-    a = update_masks_global(c2w, K, D, f2ij, f2ji, e2, init_masks=init, cfg=GlobalMaskConfig(chunk=1))
+    a = update_masks_global(c2w, K, D, f2ij, f2ji, e2, init_masks=init, cfg=GlobalMaskConfig(chunk=1, vote=0.5))
     b = update_masks_global(c2w, K, D, f2ij, f2ji, e2, cfg=CFG)
     c = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
     np.testing.assert_array_equal(a.masks, b.global_masks | init)

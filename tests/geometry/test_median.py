@@ -49,3 +49,15 @@ def test_masked_median_signed_rows_and_empty_value():
     assert np.isnan(np.asarray(masked_median(x, np.zeros_like(mask)))).all()  # default empty value: NaN
     with pytest.raises(ValueError, match="mode"):
         masked_median(x, mask, mode="upper")
+
+
+def test_masked_quantile_nonneg_is_the_lower_order_statistic():
+    from monst3r_jax.geometry.median import masked_quantile_nonneg
+
+    rng = np.random.default_rng(0)
+    x = rng.exponential(size=(37, 41)).astype(np.float32)
+    m = rng.random((37, 41)) < 0.6
+    v = np.sort(x[m])
+    for q in (0.0, 0.1, 0.25, 0.5, 1.0):  # exact: a selection, no arithmetic on the values
+        assert float(masked_quantile_nonneg(x, m, q)) == v[int(np.floor(q * (len(v) - 1)))], q
+    assert np.isnan(float(masked_quantile_nonneg(x, np.zeros_like(m), 0.25)))
