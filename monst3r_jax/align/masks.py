@@ -14,11 +14,12 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
   (``‖F_nm(p) + F_mn(p + F_nm(p))‖ < fb_thr``) and lands inside image m. DIS fails on textureless walls and on
   long baselines; without this test those failures dominate every threshold (bench: the 75th percentile of
   e_flow on static pixels is 14 px on room_orbit over all pairs, 1.4 px on FB-consistent pixels at offset 1).
-* **per-map scale**: the thresholds are relative to a low quantile (``scale_quantile``, 0.25) of the map's
-  residuals over its valid pixels, which measures the static residual of that pair as long as a quarter of
-  them is static (the median needs half: a mover covering 30-50 % of the frame raised it above the mover's own
-  residual, IoU 0.00 on validation scene val12_truck_large): α_eff = α · max(q e_flow, 0.5 px),
-  β_eff = β · max(q e_depth, 0.005). Fixed pixel thresholds cannot serve both a 1-frame and a 5-frame pair.
+* **per-map scale**: the thresholds are relative to the map's static residual, estimated over its valid pixels
+  as min(median, ``scale_ratio`` x the ``scale_quantile`` quantile) = min(median, 3 x q25): the median while
+  most pixels are static, the low quantile when a mover covers half of the valid pixels (it raised the median
+  above the mover's own residual: IoU 0.00 on validation scene val12_truck_large):
+  α_eff = α · max(scale e_flow, 0.5 px), β_eff = β · max(scale e_depth, 0.005). Fixed pixel thresholds cannot
+  serve both a 1-frame and a 5-frame pair.
 * **failed maps**: a map whose flow scale is above ``max_flow_scale`` (5 px) does not vote: DIS has followed
   the dominant motion there and no pixel of it is reliable (val12: every static pixel 29-50 px off at offsets
   3 and 5, correct at offset 1).
@@ -29,14 +30,14 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
 * **clean-up**: a 3x3 opening applied ``open_iters`` = 2 times removes structures up to 4 px wide, mostly the
   lines along depth discontinuities where DIS smooths the flow across the occlusion boundary (bench, official
   state: +0.01 to +0.03 IoU on every scene).
-* **edges used**: maps whose frame offset |m − n| ≤ max_offset (default 3: DIS is unreliable beyond), or, for a
-  frame that has no such map (e.g. oneref graphs), its maps with the smallest offset.
+* **edges used**: maps whose frame offset |m − n| ≤ max_offset (default 5; DIS on our bench is unreliable beyond),
+  or, for a frame that has no such map (e.g. oneref graphs), its maps with the smallest offset.
 
-Defaults: α = 4, β = 4, smooth 5, open_iters 2 and fb_thr 1 px were chosen on the three 24-frame bench scenes
-with the official final state (BENCHMARKS.md "Dynamic masks (IoU vs ground truth)"); scale_quantile 0.25,
-max_flow_scale 5 px, max_offset 3 and vote 0.6 on the tuning half of the procedural validation set
-(`data.validation`, ground-truth geometry and the default alignment's state; `benchmarks/masks_validation.py`),
-whose held-out half is the out-of-sample check. The self masks keep the earlier values (``SELF_MASK_CONFIG``).
+Defaults: α = 4, β = 4, max_offset 5, vote 0.5, smooth 5, open_iters 2 and fb_thr 1 px were chosen on the three
+24-frame bench scenes with the official final state (BENCHMARKS.md "Dynamic masks (IoU vs ground truth)");
+scale_quantile 0.25, scale_ratio 3 and max_flow_scale 5 px on the tuning half of the procedural validation set
+(`data.validation`, the default alignment's states; `benchmarks/masks_validation.py`), whose held-out half is the
+out-of-sample check. The self masks keep the median scale and let every map vote (``SELF_MASK_CONFIG``).
 
 Memory: every (·, H, W) intermediate is per chunk of ``chunk`` edges; the accumulators are (N, H, W).
 """
@@ -66,14 +67,15 @@ __all__ = ["SELF_MASK_CONFIG", "GlobalMaskConfig", "GlobalMasks", "update_masks_
 class GlobalMaskConfig:
     alpha: float = 4.0  # flow threshold, in units of the map's flow scale (a low quantile of its residuals)
     beta: float = 4.0  # depth threshold, in units of the map's |log depth ratio| scale; 0 disables the depth cue
-    scale_quantile: float = 0.25  # the quantile of a map's valid residuals that gives its scales (0.5: median)
+    scale_quantile: float = 0.25  # scale = min(median, scale_ratio x this quantile) of a map's valid residuals
+    scale_ratio: float = 3.0  # inf: the median alone
     max_flow_scale: float = 5.0  # px: a map whose flow scale is above this does not vote (its flow failed)
     min_flow_scale: float = 0.5  # px: floor of the flow scale (a perfect pair must not flag sub-pixel noise)
     min_depth_scale: float = 0.005  # floor of the depth scale (relative)
     fb_thr: float = 1.0  # px: forward-backward consistency threshold of the optical flow
     min_valid: int = 100  # maps with fewer valid pixels do not vote
-    max_offset: int = 3  # largest |j - i| used (per frame at least its nearest maps)
-    vote: float = 0.6  # score threshold
+    max_offset: int = 5  # largest |j - i| used (per frame at least its nearest maps)
+    vote: float = 0.5  # score threshold
     smooth: int = 5  # box filter size of the score (odd; 1 = none)
     open_iters: int = 2  # 3x3 binary opening of the thresholded global mask, this many erosions then dilations
     # edges per jitted chunk: 4 lowers the stage's peak by ~40 MB vs 8 at the same speed (room_orbit, whose
@@ -87,14 +89,15 @@ class GlobalMaskConfig:
             raise ValueError(f"GlobalMaskConfig.open_iters must be >= 0, got {self.open_iters}")
         if self.chunk < 1 or self.alpha <= 0 or self.beta < 0 or not 0 <= self.vote < 1:
             raise ValueError(f"GlobalMaskConfig: need chunk >= 1, alpha > 0, beta >= 0, 0 <= vote < 1; got {self}")
-        if not 0 < self.scale_quantile < 1 or not self.max_flow_scale > 0:
-            raise ValueError(f"GlobalMaskConfig: need 0 < scale_quantile < 1 and max_flow_scale > 0; got {self}")
+        if not 0 < self.scale_quantile < 1 or not self.scale_ratio > 0 or not self.max_flow_scale > 0:
+            raise ValueError("GlobalMaskConfig: need 0 < scale_quantile < 1, scale_ratio > 0 and max_flow_scale > 0; "
+                             f"got {self}")
 
 
-# the initial (pairwise) masks use the same test with the bench-chosen values (median scale, offsets <= 5, vote
-# 0.5, every map votes): PairViewer geometry is noisier, and these keep them precise (BENCHMARKS.md); they give
-# the first solve its static mask
-SELF_MASK_CONFIG = GlobalMaskConfig(scale_quantile=0.5, max_flow_scale=float("inf"), max_offset=5, vote=0.5)
+# the initial (pairwise) masks use the same test with the bench-chosen values (median scale, every map votes):
+# PairViewer geometry is noisier, and these keep them precise (BENCHMARKS.md); they give the first solve its
+# static mask
+SELF_MASK_CONFIG = GlobalMaskConfig(scale_ratio=float("inf"), max_flow_scale=float("inf"))
 # pairs per PairViewer call in `pair_geometries`: its PnP-RANSAC temporaries grow with it. 2 instead of 4 lowered
 # the align process's peak (room_orbit, DIS flow running beside it) from 768-796 to 762-775 MB at the same
 # speed; the results do not depend on it (each pair is solved on its own, with its own fixed key)
@@ -173,11 +176,11 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
     e_depth = jnp.abs(jnp.log(jnp.maximum(z_nm, 1e-6) / jnp.maximum(d_m, 1e-6)))
 
     n_ok = jnp.sum(valid)
-    if cfg.scale_quantile == 0.5:  # both errors are >= 0 (a norm, an abs)
-        med_f, med_d = masked_median_nonneg(e_flow, valid), masked_median_nonneg(e_depth, valid)
-    else:
-        med_f = masked_quantile_nonneg(e_flow, valid, cfg.scale_quantile)
-        med_d = masked_quantile_nonneg(e_depth, valid, cfg.scale_quantile)
+    med_f = masked_median_nonneg(e_flow, valid)  # both errors are >= 0 (a norm, an abs)
+    med_d = masked_median_nonneg(e_depth, valid)
+    if np.isfinite(cfg.scale_ratio):
+        med_f = jnp.minimum(med_f, cfg.scale_ratio * masked_quantile_nonneg(e_flow, valid, cfg.scale_quantile))
+        med_d = jnp.minimum(med_d, cfg.scale_ratio * masked_quantile_nonneg(e_depth, valid, cfg.scale_quantile))
     vote = e_flow > cfg.alpha * jnp.maximum(med_f, cfg.min_flow_scale)
     if cfg.beta > 0:
         vote = vote | (e_depth > cfg.beta * jnp.maximum(med_d, cfg.min_depth_scale))

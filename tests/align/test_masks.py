@@ -9,10 +9,7 @@ from monst3r_jax.align.masks import GlobalMaskConfig, directed_maps, mask_iou, u
 H, W, F, Z, TX = 48, 64, 50.0, 5.0, 0.5
 S = F * TX / Z  # static disparity: camera 1 is TX to the right of camera 0 -> static flow 0->1 is (-S, 0)
 ROWS, COLS = slice(14, 30), slice(20, 36)  # the object in frame 0
-# one compilation shared by the synthetic tests (2 frames, 1 forward edge); vote 0.5: one map per frame, so the
-# score is 0 or 1 before the 5x5 filter, and the analytic claims below are about a majority (0.6 would erode
-# every object by its 1-px rim: 15 of 25 neighbours)
-CFG = GlobalMaskConfig(chunk=2, vote=0.5)
+CFG = GlobalMaskConfig(chunk=2)  # one compilation shared by the synthetic tests (2 frames, 1 forward edge)
 
 
 def _cams(n=2):
@@ -71,14 +68,14 @@ def test_flow_cue_flags_the_moving_object():
 
 def test_an_object_over_half_the_valid_pixels_is_still_flagged():
     """A 40 x 40 object (52 % of frame 0, 62 % of its valid pixels; ~38 % are valid static pixels): the median
-    residual is the object's own 6 px, so a median scale puts the threshold at 24 px and misses it; the 0.25
-    quantile is a static pixel's 0 px, floored to 0.5 px, and the 2 px threshold finds it."""
+    residual is the object's own 6 px, so the median scale (every map voting) puts the threshold at 24 px and
+    misses it; 3 x the 0.25 quantile is a static pixel's 0 px, floored to 0.5 px: the 2 px threshold finds it."""
     c2w, K = _cams()
     D, fij, fji, edges, obj = _scene(d_px=6.0, rows=slice(4, 44), cols=slice(16, 56))
     g = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
-    assert CFG.scale_quantile == 0.25
+    assert (CFG.scale_quantile, CFG.scale_ratio) == (0.25, 3.0)
     assert mask_iou(g.global_masks[0], obj[0]) > 0.9
-    med_cfg = GlobalMaskConfig(chunk=2, vote=0.5, scale_quantile=0.5)
+    med_cfg = GlobalMaskConfig(chunk=2, scale_ratio=float("inf"), max_flow_scale=float("inf"))
     median = update_masks_global(c2w, K, D, fij, fji, edges, cfg=med_cfg)
     assert not median.global_masks[0].any()
 
@@ -119,7 +116,7 @@ def test_union_with_initial_masks_and_chunking():
     # the pair twice (still the symmetric layout): 2 chunks of 1 edge vs 1 chunk of 2, same fractions as once
     e2 = np.array([[0, 1], [0, 1], [1, 0], [1, 0]])
     f2ij, f2ji = fij[[0, 0, 1, 1]], fji[[0, 0, 1, 1]]
-    a = update_masks_global(c2w, K, D, f2ij, f2ji, e2, init_masks=init, cfg=GlobalMaskConfig(chunk=1, vote=0.5))
+    a = update_masks_global(c2w, K, D, f2ij, f2ji, e2, init_masks=init, cfg=GlobalMaskConfig(chunk=1))
     b = update_masks_global(c2w, K, D, f2ij, f2ji, e2, cfg=CFG)
     c = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
     np.testing.assert_array_equal(a.masks, b.global_masks | init)
