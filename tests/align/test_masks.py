@@ -19,7 +19,7 @@ def _cams(n=2):
     return c2w, np.broadcast_to(K, (n, 3, 3)).copy()
 
 
-def _scene(d_px=0.0, depth_scale=1.0):
+def _scene(d_px=0.0, depth_scale=1.0, rows=ROWS, cols=COLS):
     """Fronto-parallel wall at depth Z seen by two cameras; an object moves by d_px (x) on top of the camera
     motion (flow cue) and/or has depth_scale x its depth in frame 1 (motion along the ray: depth cue).
 
@@ -31,14 +31,14 @@ def _scene(d_px=0.0, depth_scale=1.0):
     fij = np.zeros((2, 2, H, W), np.float32)
     fji = np.zeros((2, 2, H, W), np.float32)
     fij[0, 0], fji[0, 0] = -S, S
-    fij[0, 0][ROWS, COLS] = -S + d_px
-    cols1 = slice(COLS.start + shift, COLS.stop + shift)
-    fji[0, 0][ROWS, cols1] = S - d_px
+    fij[0, 0][rows, cols] = -S + d_px
+    cols1 = slice(cols.start + shift, cols.stop + shift)
+    fji[0, 0][rows, cols1] = S - d_px
     D = np.full((2, H, W), Z, np.float32)
-    D[1][ROWS, cols1] = Z * depth_scale
+    D[1][rows, cols1] = Z * depth_scale
     obj = np.zeros((2, H, W), bool)
-    obj[0][ROWS, COLS] = True
-    obj[1][ROWS, cols1] = True
+    obj[0][rows, cols] = True
+    obj[1][rows, cols1] = True
     # symmetrised layout: edge 1 = (1, 0), flows swapped
     fij[1], fji[1] = fji[0], fij[0]
     return D, fij, fji, np.array([[0, 1], [1, 0]]), obj
@@ -64,6 +64,32 @@ def test_flow_cue_flags_the_moving_object():
     occluded = (rr >= ROWS.start) & (rr < ROWS.stop) & (cc - S >= COLS.start + 1) & (cc - S < COLS.stop + 1)
     expect = obj[0] | (~obj[0] & (cc >= S) & ~occluded)
     np.testing.assert_array_equal(g.n_valid[0] == 1, expect)
+
+
+def test_an_object_over_half_the_valid_pixels_is_still_flagged():
+    """A 40 x 40 object (52 % of frame 0, 62 % of its valid pixels; ~38 % are valid static pixels): the median
+    residual is the object's own 6 px, so the median scale (every map voting) puts the threshold at 24 px and
+    misses it; 3 x the 0.25 quantile is a static pixel's 0 px, floored to 0.5 px: the 2 px threshold finds it."""
+    c2w, K = _cams()
+    D, fij, fji, edges, obj = _scene(d_px=6.0, rows=slice(4, 44), cols=slice(16, 56))
+    g = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
+    assert (CFG.scale_quantile, CFG.scale_ratio) == (0.25, 3.0)
+    assert mask_iou(g.global_masks[0], obj[0]) > 0.9
+    med_cfg = GlobalMaskConfig(chunk=2, scale_ratio=float("inf"), max_flow_scale=float("inf"))
+    median = update_masks_global(c2w, K, D, fij, fji, edges, cfg=med_cfg)
+    assert not median.global_masks[0].any()
+
+
+def test_a_map_whose_flow_failed_does_not_vote():
+    """Flows 8 px off everywhere (forward-backward consistent, like DIS dragged by a large mover): the map's flow
+    scale 8 px > max_flow_scale 5 px, so no pixel counts as measured by it."""
+    c2w, K = _cams()
+    D, fij, fji, edges, _ = _scene(d_px=0.0)
+    ok = update_masks_global(c2w, K, D, fij, fji, edges, cfg=CFG)
+    g = update_masks_global(c2w, K, D, fij + np.float32(8.0) * np.array([1, 0], np.float32)[None, :, None, None],
+                            fji - np.float32(8.0) * np.array([1, 0], np.float32)[None, :, None, None], edges, cfg=CFG)
+    assert ok.n_valid.sum() > 0.8 * 2 * H * W and not ok.global_masks.any()
+    assert g.n_valid.sum() == 0 and not g.global_masks.any()
 
 
 def test_small_motion_and_static_scene_stay_static():
