@@ -44,10 +44,11 @@ def _metrics(res, gt):
 
 def run_scene(scene: str, pairs_dir: str, state: str, robust: list[str], suffix: str = "_flow",
               resolve: bool = False, init_cfg=None) -> dict:
-    from monst3r_jax.align.api import compute_dynamic_masks, global_align
+    from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.masks import robust_self_masks, update_masks_global
     from monst3r_jax.align.pairs_io import load_pairs
+    from monst3r_jax.align.stages import compute_dynamic_masks
 
     sdir = os.path.join(BENCH, "scenes", scene)
     path = os.path.join(pairs_dir, f"{scene}{suffix}.npz")

@@ -132,7 +132,8 @@ def main(argv=None) -> int:
 
     h, w = frames.images.shape[1:3]
     # history = the last solve's (the re-solve with the updated masks when it ran)
-    iters = len(res.history.get("objective", res.history.get("total", [])))
+    h = res.history.solutions[-1].history if res.history.solutions else None
+    iters = len(getattr(h, "objective", getattr(h, "total", []))) if h is not None else 0
     print(f"\n{n} frames {w}x{h}, {len(edges)} directed pairs, model {args.config}, solver {args.solver} "
           f"({iters} iterations in the last solve), jax {jax.__version__} on {jax.devices()[0].platform}, "
           f"load average at end {os.getloadavg()[0]:.1f}")

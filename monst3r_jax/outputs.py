@@ -24,7 +24,6 @@ holding nothing but the files above (an official demo folder, one from before th
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import pathlib
@@ -35,35 +34,14 @@ import numpy as np
 import PIL.Image
 
 from monst3r_jax.atomic import atomic_dir, refuse_non_empty, remove_stale_temporaries
+from monst3r_jax.geometry.unproject import unproject_np
 from monst3r_jax.io.trajectory_files import read_intrinsics, read_tum, rotmat_to_quat_xyzw, write_intrinsics, write_tum
-
-
-@dataclasses.dataclass
-class Reconstruction:
-    images: np.ndarray  # (N, H, W, 3) uint8
-    c2w: np.ndarray  # (N, 4, 4) cam-to-world
-    intrinsics: np.ndarray  # (N, 3, 3)
-    depths: np.ndarray  # (N, H, W) z-depth
-    conf: np.ndarray  # (N, H, W) raw confidence (>= 1; cleaned pixels may be 0)
-    init_conf: np.ndarray  # (N, H, W) raw confidence before clean-up
-    dynamic_masks: np.ndarray  # (N, H, W) bool
-    pts3d: np.ndarray | None = None  # (N, H, W, 3) world points; computed from depth if None
-    meta: dict = dataclasses.field(default_factory=dict)
-
-    def world_points(self) -> np.ndarray:
-        if self.pts3d is not None:
-            return self.pts3d
-        return unproject_to_world(self.depths, self.intrinsics, self.c2w)
+from monst3r_jax.reconstruction import Reconstruction  # noqa: F401  (re-exported: outputs.Reconstruction)
 
 
 def unproject_to_world(depths: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """(N,H,W) z-depth, (N,3,3), (N,4,4) cam-to-world -> (N,H,W,3) world points, integer pixel grid (optimiser)."""
-    n, h, w = depths.shape
-    v, u = np.mgrid[0:h, 0:w].astype(depths.dtype)
-    x = (u[None] - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None] * depths
-    y = (v[None] - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None] * depths
-    cam = np.stack([x, y, depths], -1)  # (N, H, W, 3)
-    return np.einsum("nij,nhwj->nhwi", c2w[:, :3, :3], cam) + c2w[:, None, None, :3, 3]
+    """(N,H,W) z-depth, (N,3,3), (N,4,4) cam-to-world -> (N,H,W,3) world points (`geometry.unproject`)."""
+    return unproject_np(depths, K, c2w)
 
 
 def savez_mixed(path: pathlib.Path, arrays: dict, stored=()) -> None:

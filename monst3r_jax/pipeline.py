@@ -24,7 +24,7 @@ from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.graph import make_pairs
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.images import Frames, InputError, load_frames
-from monst3r_jax.outputs import Reconstruction
+from monst3r_jax.reconstruction import Reconstruction
 from monst3r_jax.utils import peak_rss_mb
 
 
@@ -163,11 +163,7 @@ def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfi
         flow_backend = make_flow_backend(cfg.flow, cfg.flow_weights, progress=cfg.progress)
     res = global_align(pairs, cfg.align, solver=cfg.solver, parity=cfg.parity, lm_iters=cfg.lm_iters,
                        progress=cfg.progress, mask_refiner=mask_refiner, flow_backend=flow_backend)
-    meta = {"flow": flow, **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()}}
-    meta["final objective"] = f"{res.losses['total']:.6g}"
-    return Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
-                          conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, cfg.parity),
-                          pts3d=res.pts3d, meta=meta)
+    return res.to_reconstruction(pairs.images, {"flow": flow}, dynamic_masks=output_masks(res, cfg.parity))
 
 
 def reconstruct(frames_or_path, model, params, config: PipelineConfig = PipelineConfig(),

@@ -1,29 +1,41 @@
-"""Global alignment of pairwise pointmaps (PIPELINE §5): scene graphs, saved pairs, the official
-parameterisation and objective, the MST init and the Adam solver."""
+"""Global alignment of pairwise pointmaps (PIPELINE §5): `global_align` and what it is configured with.
 
-from monst3r_jax.align.adam import AdamState, adam_init, adam_solve, adam_update
-from monst3r_jax.align.config import AlignConfig, lr_at
-from monst3r_jax.align.graph import make_pairs
-from monst3r_jax.align.implicit import aligned_params, implicit_attach
-from monst3r_jax.align.mst import MSTInit, mst_init
-from monst3r_jax.align.objective import AlignData, make_align_data, objective, temporal_loss
-from monst3r_jax.align.pairs_io import PairsData, load_pairs, save_pairs
-from monst3r_jax.align.params import (
-    AlignParams,
-    cam_to_world,
-    depths,
-    encode_params,
-    focal_values,
-    freeze_mask,
-    from_official,
-    intrinsics,
-    pair_transforms,
-)
+The names a user needs, imported lazily (``from monst3r_jax.align import AlignConfig`` loads neither JAX nor a
+solver); the building blocks live in the submodules (``params``, ``objective``, ``mst``, ``window``, ...).
+"""
 
-__all__ = [
-    "AdamState", "AlignConfig", "AlignData", "AlignParams", "MSTInit", "PairsData", "adam_init", "adam_solve",
-    "adam_update", "aligned_params", "cam_to_world", "depths", "encode_params", "focal_values", "freeze_mask",
-    "from_official", "implicit_attach", "intrinsics", "load_pairs", "lr_at", "make_align_data", "make_pairs",
-    "mst_init", "objective",
-    "pair_transforms", "save_pairs", "temporal_loss",
-]
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "AlignConfig": "monst3r_jax.align.config",
+    "global_align": "monst3r_jax.align.api",
+    "AlignResult": "monst3r_jax.align.result",
+    "Preset": "monst3r_jax.align.result",
+    "Hold": "monst3r_jax.align.hold",
+    "LMConfig": "monst3r_jax.align.lm",
+    "LMSolver": "monst3r_jax.align.lm",
+    "AdamSolver": "monst3r_jax.align.adam",
+    "OptxSolver": "monst3r_jax.align.lm_optx",
+    "Solution": "monst3r_jax.align.solution",
+    "Stop": "monst3r_jax.align.solution",
+    "PairsData": "monst3r_jax.align.pairs_io",
+    "load_pairs": "monst3r_jax.align.pairs_io",
+    "save_pairs": "monst3r_jax.align.pairs_io",
+    "make_pairs": "monst3r_jax.align.graph",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'monst3r_jax.align' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)

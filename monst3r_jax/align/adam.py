@@ -9,14 +9,18 @@ an iteration is the one computed *before* its step, like the official curves.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from monst3r_jax.align.config import AlignConfig, lr_at
-from monst3r_jax.align.objective import AlignData, objective
+from monst3r_jax.align.hold import Hold
+from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
+from monst3r_jax.align.solution import AdamHistory, Problem, Solution, Stop
 
 
 class AdamState(NamedTuple):
@@ -79,3 +83,23 @@ def adam_solve(params: AlignParams, data: AlignData, cfg: AlignConfig, frozen: A
     if frozen is not None:
         jax.tree.map(lambda f, p: jnp.broadcast_shapes(jnp.shape(f), jnp.shape(p)), frozen, params)
     return _loop_jit(params, data, cfg, frozen, state, jnp.int32(start_iter), n_steps=n_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class AdamSolver:
+    """The paper's solver: ``AlignConfig.niter`` Adam iterations on its schedule (module docstring). Holds
+    ``hold``'s values (not the gauge: the official optimiser moves every other coordinate)."""
+
+    name = "adam"
+
+    def solve(self, params0: AlignParams, problem: Problem, hold: Hold | None = None) -> Solution:
+        data, cfg = problem.data, problem.cfg
+        hold = Hold.frames(params0.poses.shape[0]) if hold is None else hold
+        p, _, h = adam_solve(params0, data, cfg, frozen=hold.freeze_tree())
+        h = {k: np.asarray(v) for k, v in h.items()}
+        total, terms = objective(p, data, cfg, epoch=cfg.niter)  # the objective after the schedule
+        finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(p))
+        return Solution(params=p, objective=float(total), terms={k: float(v) for k, v in terms.items()},
+                        history=AdamHistory(total=h.pop("total"), lr=h.pop("lr"), terms=h),
+                        stop=Stop.MAX_ITERS if finite else Stop.NON_FINITE, hold=hold,
+                        with_flow=flow_enabled(data, cfg))

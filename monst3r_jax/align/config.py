@@ -22,7 +22,10 @@ class AlignConfig:
     flow_loss_thre: float = 25.0  # whole flow term dropped for one iteration above this (0 = never)
     pxl_thre: float = 50.0  # per-element smooth-L1 cut-off
     norm_pw_scale: bool = True  # pair scales renormalised to geometric mean 0.5 in every forward pass
-    # --- solver (Adam) ---
+    # --- solver ---
+    # the solver object (`align.LMSolver`, `align.AdamSolver`, ...); None: Adam in parity mode, LM otherwise
+    solver: object = None
+    # --- Adam ---
     niter: int = 300
     schedule: str = "linear"  # 'linear' | 'cosine'
     lr: float = 0.01
@@ -35,7 +38,7 @@ class AlignConfig:
     # --- memory ---
     chunk_size: int = 8  # edges per chunk inside the objective (bounds (E,H,W,.) intermediates)
     # drop compiled programs between stages when a persistent compilation cache can reload them
-    # (jit.release_programs; room_orbit peak 1.44 -> 0.80 GB with the other session-6 changes)
+    # (jit.release_programs): a lower peak memory (`benchmarks/align_e2e.py`)
     release_programs: bool = True
     # --- window-wise mode (long videos, align/window.py; official demo defaults) ---
     window_wise: bool = False
@@ -51,6 +54,9 @@ class AlignConfig:
             raise ValueError(f"AlignConfig.window_size must be >= 2, got {self.window_size}")
         if not 0.0 <= self.window_overlap_ratio < 1.0:
             raise ValueError(f"AlignConfig.window_overlap_ratio must be in [0, 1), got {self.window_overlap_ratio}")
+        if self.solver is not None and not isinstance(self.solver, str) and not hasattr(self.solver, "solve"):
+            raise ValueError(f"AlignConfig.solver must be a solver object (LMSolver, AdamSolver, ...), a name or "
+                             f"None, got {self.solver!r}")
         if self.niter < 0:
             raise ValueError(f"AlignConfig.niter must be >= 0, got {self.niter}")
 

@@ -10,10 +10,10 @@ Chart and gauge
 ---------------
 The optimum is a stationary point in the tangent chart the LM steps in: ``p(z) = retract(p*, dc, dl)``
 (`lm_blocks.retract`: so(3) / translation / log-scale / 20 ln f / log-depth increments, re-encoded into
-the official parameterisation), ``z = (dl (N, H, W), dc (K,))``, ``K = 6N + 1 + 7E``. The objective is
-invariant to a rigid world motion and to a common shift of the raw pair log-scales, so exactly the
-coordinates the LM holds are removed: the pose of the gauge frame (``info['fixed_frame']``; with
-``frozen_frames`` their poses and depths instead), sigma_0, and the focal with ``freeze_focal``. On the
+the official parameterisation), ``z = (dl (N, H, W), dc (K,))``, ``K = 6N + 1 + 7E``. Exactly the
+coordinates the LM holds are removed, read from the same `hold.Hold` (``Solution.hold``): the gauge (a
+gauge frame's pose unless held poses fix the rigid motion; sigma_0 unless the common pair scale is a
+physical unknown, as with frozen depths and ``norm_pw_scale=False``) and the held values. On the
 remaining coordinates ``F(z, data) = objective(p(z), data)`` has ``grad_z F(0, data) = 0`` and a positive
 definite Hessian ``H`` at a strict local minimum, so
 
@@ -47,30 +47,16 @@ This takes the stiff per-pixel curvatures (1/||r|| of the norms) out of the iter
 in O(K) iterations at most, independently of H W.
 
 Cost of one backward pass: ``(3 + 2 n_cg)`` HVPs (diagonal, right-hand side, back-substitution, CG) plus
-one forward-over-reverse product for the data cotangent; one HVP is ~3-4x an objective + gradient
-evaluation. Eagerly (``jax.grad`` outside jit) each operator is compiled once and the CG loop runs on the
-host; under ``jax.jit`` the same algebra uses ``jax.scipy.sparse.linalg.cg`` (one larger XLA graph; on the
-loaded 2-core CPU, 6 x 10 test problem: first eager grad ~33 s, first jitted value_and_grad ~51 s, both
-mostly compilation; cotangents equal to 2e-11 relative).
-Memory: that of ``jax.grad(objective)`` plus a few (N, H, W) and (K,) vectors (no (E, H, W, .)
-intermediate beyond the objective's own chunks). The CG has no preconditioner; its iteration count grows
-with the conditioning of S (K = 6N + 1 + 7E: 1475 for N = 24, E = 190), so a camera-block preconditioner
-would be the next step for large graphs.
+one forward-over-reverse product for the data cotangent. Eagerly (``jax.grad`` outside jit) each operator is
+compiled once and the CG loop runs on the host; under ``jax.jit`` the same algebra uses
+``jax.scipy.sparse.linalg.cg`` (one larger XLA graph, slower to compile). Memory: that of
+``jax.grad(objective)`` plus a few (N, H, W) and (K,) vectors. The CG has no preconditioner; its iteration
+count grows with the conditioning of S (K = 6N + 1 + 7E).
 
-Regulariser: ``damping`` (default 0) adds ``damping`` times a curvature scale (the mean depth diagonal for
-the depths, mean |H 1| over the free camera coordinates for the cameras), i.e. solves ``(H + mu I) x = u``:
-a documented bias, only for a (near) singular H (e.g. a frame whose depths see no residual). Pixels whose
-depth curvature is not positive (zero confidence everywhere) are treated as held (their row is zero).
-
-Accuracy: the adjoint is the derivative of the exact stationary point. The IRLS-LM converges linearly and
-stops at a round-off floor (it compares objective values): on the 6 x 10 test problem in float64 its
-chart gradient was ~4e-9 at rtol 1e-15; :func:`newton_polish` (exact Newton steps with the same solve)
-takes it to < 1e-11. Finite differences of the polished re-solve match the adjoint to <= 7e-7 relative
-(tests/align/test_implicit.py).
-
-``aligned_params`` runs eagerly (like ``solve_lm``), under ``jax.grad``/``jax.vjp`` but not under
-``jax.jit``; :func:`implicit_attach` attaches the same adjoint to an optimum obtained any other way and
-can be used under ``jax.jit``.
+Regulariser: ``damping`` (default 0) solves ``(H + mu I) x = u`` with mu = ``damping`` x a curvature scale
+(a bias, only for a near-singular H). Pixels with no positive depth curvature are treated as held.
+Accuracy: the IRLS-LM stops at a round-off floor; :func:`newton_polish` (exact Newton steps with the same
+solve) goes below it (tests/align/test_implicit.py: finite differences of the polished re-solve).
 """
 
 from __future__ import annotations
@@ -84,10 +70,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm import LMConfig, solve_lm
+from monst3r_jax.align.hold import Hold
+from monst3r_jax.align.kinks import nonsmooth_margins  # noqa: F401  (part of this module's API)
+from monst3r_jax.align.lm import LMConfig, LMSolver, lm_hold
 from monst3r_jax.align.lm_blocks import n_cams, retract
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
+from monst3r_jax.align.solution import Problem
 
 DIFF_FIELDS = ("pred_i", "pred_j", "conf_i", "conf_j", "flow_ij", "flow_ji")
 
@@ -105,8 +94,7 @@ class ImplicitConfig:
 class _Spec:
     cfg: AlignConfig
     with_flow: bool
-    depth_fixed: tuple  # (N,) bool: frozen frames
-    focal_fixed: bool
+    hold: Hold  # with the gauge (`Hold.with_gauge`): the coordinates the solver held
     opts: ImplicitConfig
 
 
@@ -117,12 +105,9 @@ def _split(data: AlignData):
 
 
 def _free_masks(spec: _Spec, pose_fixed, n: int, e: int, dtype):
-    """(N, 1, 1) depth mask and (K,) camera mask, 1 = free coordinate of the chart; ``pose_fixed`` (N,) bool."""
-    fixed = jnp.concatenate([jnp.repeat(jnp.asarray(pose_fixed, bool), 6),
-                             jnp.full((1,), spec.focal_fixed), jnp.zeros(7 * e, bool)])
-    fixed = fixed.at[6 * n + 1 + 6].set(True)  # sigma_0: the common log-scale shift
-    fd = 1.0 - np.asarray(spec.depth_fixed, float)[:, None, None]
-    return jnp.asarray(fd, dtype), (~fixed).astype(dtype)
+    """(N, 1, 1) depth mask and (K,) camera mask, 1 = free coordinate of the chart (``spec.hold``'s)."""
+    fd = 1.0 - spec.hold.depth_fixed.astype(float)[:, None, None]
+    return jnp.asarray(fd, dtype), jnp.asarray(~spec.hold.camera_fixed(e), dtype)
 
 
 class _Ops(NamedTuple):
@@ -280,7 +265,6 @@ class _InfoBox:
 class _SolveSpec:
     spec: _Spec
     lm: LMConfig
-    frozen: tuple  # (N,) bool
     box: _InfoBox
 
 
@@ -288,14 +272,10 @@ def _solve_primal(ss: _SolveSpec, params0, diff, rest):
     leaves = jax.tree.leaves((params0, diff, rest))
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         raise TypeError("aligned_params: runs the LM loop eagerly and cannot be traced (jax.jit/vmap/jvp); "
-                        "solve with solve_lm and differentiate implicit_attach(p_star, ...) instead")
-    frozen = np.asarray(ss.frozen, bool)
-    p_star, info = solve_lm(params0, rest._replace(**diff), ss.spec.cfg, ss.lm,
-                            frozen_frames=frozen if frozen.any() else None, freeze_focal=ss.spec.focal_fixed)
-    ss.box.info = info
-    n = params0.poses.shape[0]
-    pose_fixed = frozen if frozen.any() else np.arange(n) == info["fixed_frame"]
-    return p_star, jnp.asarray(pose_fixed)
+                        "solve with LMSolver and differentiate implicit_attach(p_star, ...) instead")
+    sol = LMSolver(ss.lm).solve(params0, Problem(rest._replace(**diff), ss.spec.cfg), ss.spec.hold)
+    ss.box.info = sol
+    return sol.params, jnp.asarray(ss.spec.hold.pose_fixed)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -316,22 +296,6 @@ def _solve_bwd(ss, res, ct):
 _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
-def _frame_mask(sel, n: int, name: str) -> np.ndarray:
-    m = np.zeros(n, bool)
-    if sel is None:
-        return m
-    sel = np.asarray(sel)
-    if sel.dtype == bool:
-        if sel.shape != (n,):
-            raise ValueError(f"{name}: bool frame mask must be ({n},), got {sel.shape}")
-        return sel.copy()
-    sel = sel.astype(int).reshape(-1)
-    if sel.size and (sel.min() < 0 or sel.max() >= n):
-        raise ValueError(f"{name}: frame indices must be in 0..{n - 1}, got {sel.tolist()}")
-    m[sel] = True
-    return m
-
-
 def _with_flow(data, cfg, with_flow, name):
     wf = flow_enabled(data, cfg) if with_flow is None else bool(with_flow)
     if wf and not flow_enabled(data, cfg):
@@ -341,14 +305,15 @@ def _with_flow(data, cfg, with_flow, name):
 
 def implicit_attach(p_star: AlignParams, data: AlignData, cfg: AlignConfig, fixed_frame: int | None = None,
                     with_flow: bool | None = None, frozen_frames=None, freeze_focal: bool = False,
-                    opts: ImplicitConfig = ImplicitConfig()) -> AlignParams:
-    """``p_star`` (an optimum of the objective for ``data``, e.g. from ``solve_lm``) as a differentiable
-    function of ``data``: the value is ``p_star``, the VJP the implicit adjoint. The gauge must be the one
-    the optimum was computed with: ``fixed_frame`` = ``info['fixed_frame']`` of ``solve_lm`` (ignored when
-    ``frozen_frames`` is given), ``with_flow`` = ``info['with_flow']`` (None: whenever the data has flows).
+                    opts: ImplicitConfig = ImplicitConfig(), hold: Hold | None = None) -> AlignParams:
+    """``p_star`` (an optimum of the objective for ``data``, e.g. from `LMSolver`) as a differentiable
+    function of ``data``: the value is ``p_star``, the VJP the implicit adjoint. The held coordinates must be
+    the ones the optimum was computed with: ``hold`` = ``Solution.hold``, or the shorthands ``fixed_frame``
+    (the gauge frame, required when no frame is frozen), ``frozen_frames`` and ``freeze_focal``;
+    ``with_flow`` = ``Solution.with_flow`` (None: whenever the data has flows).
     Jit-compatible (the arguments after ``cfg`` are static Python values)."""
     spec, pose_fixed = _gauge_spec(p_star, data, cfg, fixed_frame, with_flow, frozen_frames, freeze_focal,
-                                   "implicit_attach")
+                                   "implicit_attach", hold)
     spec = dataclasses.replace(spec, opts=opts)
     diff, rest = _split(data)
     return _attach(spec, p_star, diff, rest, pose_fixed)
@@ -356,37 +321,38 @@ def implicit_attach(p_star: AlignParams, data: AlignData, cfg: AlignConfig, fixe
 
 def aligned_params(params0: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig = LMConfig(),
                    frozen_frames=None, freeze_focal: bool = False, opts: ImplicitConfig = ImplicitConfig(),
-                   return_info: bool = False):
-    """LM optimum of the objective from ``params0`` (``solve_lm``), differentiable w.r.t. the float fields
-    of ``data`` by the implicit adjoint (module docstring); no gradient flows to ``params0``.
+                   return_info: bool = False, hold: Hold | None = None):
+    """LM optimum of the objective from ``params0`` (`LMSolver`), differentiable w.r.t. the float fields
+    of ``data`` by the implicit adjoint (module docstring); no gradient flows to ``params0``. ``hold`` (or
+    the shorthands ``frozen_frames`` / ``freeze_focal``): held values; the gauge is added as the LM does.
 
     Eager (not under ``jax.jit``); works under ``jax.grad`` / ``jax.vjp``. The derivative is exact only at
     a stationary point: solve to a tight ``lm.rtol`` when the gradient matters. Returns ``params`` or
-    ``(params, info)`` (``solve_lm``'s info) with ``return_info``.
+    ``(params, solution)`` (the `Solution`) with ``return_info``.
     """
-    n = params0.poses.shape[0]
-    frozen = _frame_mask(frozen_frames, n, "aligned_params: frozen_frames")
+    if hold is None:
+        hold = Hold.frames(params0.poses.shape[0], frozen=frozen_frames, focal=freeze_focal,
+                           name="aligned_params: frozen_frames")
     spec = _Spec(cfg=cfg, with_flow=_with_flow(data, cfg, lm.with_flow, "aligned_params"),
-                 depth_fixed=tuple(bool(b) for b in frozen), focal_fixed=bool(freeze_focal), opts=opts)
-    ss = _SolveSpec(spec=spec, lm=lm, frozen=tuple(bool(b) for b in frozen), box=_InfoBox())
+                 hold=lm_hold(params0, cfg, lm, hold), opts=opts)
+    ss = _SolveSpec(spec=spec, lm=lm, box=_InfoBox())
     diff, rest = _split(data)
     out = _solve(ss, params0, diff, rest)
     return (out, ss.box.info) if return_info else out
 
 
-def _gauge_spec(p, data, cfg, fixed_frame, with_flow, frozen_frames, freeze_focal, name):
+def _gauge_spec(p, data, cfg, fixed_frame, with_flow, frozen_frames, freeze_focal, name, hold=None):
     n = p.poses.shape[0]
-    frozen = _frame_mask(frozen_frames, n, f"{name}: frozen_frames")
-    if frozen.any():
-        pose_fixed = frozen
-    else:
-        if fixed_frame is None or not 0 <= int(fixed_frame) < n:
-            raise ValueError(f"{name}: fixed_frame must be in 0..{n - 1} (info['fixed_frame'] of "
-                             f"solve_lm) when no frames are frozen, got {fixed_frame}")
-        pose_fixed = np.arange(n) == int(fixed_frame)
-    spec = _Spec(cfg=cfg, with_flow=_with_flow(data, cfg, with_flow, name),
-                 depth_fixed=tuple(bool(b) for b in frozen), focal_fixed=bool(freeze_focal), opts=ImplicitConfig())
-    return spec, jnp.asarray(pose_fixed)
+    if hold is None:
+        hold = Hold.frames(n, frozen=frozen_frames, focal=freeze_focal, name=f"{name}: frozen_frames")
+        if not any(hold.poses) and (fixed_frame is None or not 0 <= int(fixed_frame) < n):
+            raise ValueError(f"{name}: fixed_frame must be in 0..{n - 1} (Solution.hold.gauge_frame) when no "
+                             f"frames are frozen, got {fixed_frame}")
+        hold = hold.with_gauge(p, cfg.norm_pw_scale, fixed_frame)
+    elif hold.n != n:
+        raise ValueError(f"{name}: the hold is for {hold.n} frames, the parameters have {n}")
+    spec = _Spec(cfg=cfg, with_flow=_with_flow(data, cfg, with_flow, name), hold=hold, opts=ImplicitConfig())
+    return spec, jnp.asarray(hold.pose_fixed)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -407,39 +373,6 @@ def stationarity(p: AlignParams, data: AlignData, cfg: AlignConfig, fixed_frame:
                                    "stationarity")
     diff, rest = _split(data)
     return _chart_grad(spec, p, diff, rest, pose_fixed)
-
-
-def nonsmooth_margins(p: AlignParams, data: AlignData, cfg: AlignConfig) -> dict:
-    """Distances of ``p`` from the objective's kinks (host floats): ``align`` = min ||r|| over the alignment
-    residuals with positive weight, ``temporal_rot`` / ``temporal_trans`` = min ||R_rel - I||_F / ||t_rel||
-    over consecutive frames (inf for one frame). Where one is ~0 the optimum sits on a kink and the implicit
-    derivative (which differentiates the norm as if smooth there) is not the derivative of the re-solve."""
-    from monst3r_jax.align.params import cam_to_world, focal_values, pair_transforms, principal_point
-    from monst3r_jax.geometry.camera import depth_to_points, transform_points
-
-    n, h, w = p.log_depth.shape
-    e = p.pw_poses.shape[0]
-    c2w = cam_to_world(p)
-    pp = jnp.broadcast_to(principal_point((h, w), p.log_depth.dtype), (n, 2))
-    world = transform_points(c2w, depth_to_points(jnp.exp(p.log_depth), focal_values(p), pp))  # (N, H, W, 3)
-    P = pair_transforms(p, cfg.norm_pw_scale)
-
-    def edge(k):  # one edge at a time: no (E, H, W, 3) temporaries
-        big = jnp.asarray(jnp.inf, world.dtype)
-        out = []
-        for fr, pred, conf in ((data.ei, data.pred_i, data.conf_i), (data.ej, data.pred_j, data.conf_j)):
-            r = jnp.linalg.norm(world[fr[k]] - transform_points(P[k], pred[k]), axis=-1)
-            out.append(jnp.min(jnp.where(conf[k] > 1, r, big)))  # weight ln conf > 0
-        return jnp.minimum(*out)
-
-    align = float(jnp.min(jax.lax.map(edge, jnp.arange(e))))
-    if n < 2:
-        return dict(align=align, temporal_rot=float("inf"), temporal_trans=float("inf"))
-    R, t = c2w[:, :3, :3], c2w[:, :3, 3]
-    rrel = jnp.einsum("nji,njk->nik", R[:-1], R[1:]) - jnp.eye(3, dtype=R.dtype)
-    trel = jnp.einsum("nji,nj->ni", R[:-1], t[1:] - t[:-1])
-    return dict(align=align, temporal_rot=float(jnp.min(jnp.linalg.norm(rrel.reshape(n - 1, 9), axis=-1))),
-                temporal_trans=float(jnp.min(jnp.linalg.norm(trel, axis=-1))))
 
 
 def newton_polish(p: AlignParams, data: AlignData, cfg: AlignConfig, fixed_frame: int | None = None,

@@ -23,17 +23,17 @@ Design
 * **Charts.** Tangent updates (so(3) rotation vectors, translations, log scale, log depth, 20 ln f)
   re-encoded into the official quaternion / signed-log1p parameterisation after every step (`retract`).
   The pair-scale normalisation (geometric mean 0.5) is linear in the raw log scales and is applied exactly
-  as a projection. Gauge: the objective is invariant to a rigid world motion and a common log-scale
-  shift, so the pose of ``fixed_frame`` (default: the frame with the smallest stored translation, i.e.
-  the MST world camera, whose translation the official optimiser also never moves) and sigma_0 are held.
+  as a projection. Held coordinates: one `hold.Hold` (held values plus the gauge: the pose of a gauge
+  frame, by default the frame with the smallest stored translation, i.e. the MST world camera, whose
+  translation the official optimiser also never moves, and sigma_0 where the common scale is no unknown).
 * **Flow term.** The official optimiser switches the flow term on at 10 % of its schedule and drops it
   for one iteration whenever flow_i + flow_j > flow_loss_thre. LM has no schedule: it minimises the
   objective as it stands after the switch-on (epoch >= start, flow on) from the first iteration
   (``LMConfig.with_flow``; False = the epoch-0 objective). The gate, the kept-element mask
   (loss < pxl_thre) and the normalising counts are evaluated at the current accepted iterate and held
   fixed while a step is tried (otherwise a step could "win" by pushing the flow term above the gate).
-  ``info['objective_official']`` is the un-frozen official value at every accepted iterate.
-* **optimistix.** `solve_lm_optx` (module `lm_optx`) runs the same IRLS outer loop with the stock
+  ``LMHistory.objective_official`` is the un-frozen official value at every accepted iterate.
+* **optimistix.** `OptxSolver` / `solve_lm_optx` (module `lm_optx`) runs the same IRLS outer loop with the stock
   ``optimistix.GaussNewton`` / ``LevenbergMarquardt`` (``optimistix.least_squares``) on the full,
   unstructured weighted problem, a reference for small problems only: it cannot exploit the diagonal depth
   block, so its dense linear solves scale with N H W unknowns.
@@ -47,64 +47,71 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm_blocks import FlowLin, Tables, build_tables, decode, occurrence_groups, retract
-from monst3r_jax.align.lm_schur import lm_direction
+from monst3r_jax.align.hold import Held, Hold
+from monst3r_jax.align.lm_blocks import Tables, build_tables, decode, occurrence_groups, retract
+from monst3r_jax.align.lm_flow import FlowLin
+from monst3r_jax.align.lm_schur import StepOptions, lm_direction
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
+from monst3r_jax.align.solution import LMHistory, Problem, Solution, Stop
 from monst3r_jax.jit import tuned_jit
 
-# LLVM -O1 for the two LM programs: compiles 1.6x faster (26 -> 17 s for the room_orbit step, loaded machine) and
-# ran no slower side by side (13.1 vs 16.9 s per step); the big fusions gain nothing from -O2's extra passes
+# LLVM -O1 for the two LM programs: compiles ~1.6x faster and runs no slower (the big fusions gain nothing from
+# -O2's extra passes); `benchmarks/align_lm.py`
 _LM_CPU = {"xla_backend_optimization_level": 1}
 
 
 @dataclasses.dataclass(frozen=True)
 class LMConfig:
     max_iters: int = 30
-    # initial Marquardt damping. With the early stop (rtol) it is also the regulariser of the few iterations that
-    # run: the default mode on the three 24-frame bench scenes (whole pipeline, BENCHMARKS.md) gave room_handheld
-    # ATE / AbsRel s / s&s 0.0184 / 0.01003 / 0.00895 at 1e-4, 0.0196 / 0.00951 / 0.00844 at 1.75e-2 (official
-    # 0.0199 / 0.00956 / 0.00862) and 0.0210 / 0.00905 / 0.00802 at 3e-2: depth improves, poses degrade with it.
-    # 1.75e-2 is within the official values on all three (chosen on them: treat as tuned, not validated).
+    # initial Marquardt damping; with the early stop (rtol) also the regulariser of the few iterations that run:
+    # larger values trade pose accuracy for depth accuracy. Tuned on the 24-frame bench scenes (not validated
+    # elsewhere): `benchmarks/align_e2e.py --solver lm`
     lam0: float = 1.75e-2
     lam_max: float = 1e8  # stop when the damping exceeds this (no descent step found)
     eps: float = 1e-6  # IRLS norm floor (scene units)
     with_flow: bool | None = None  # None: the flow term whenever the data/config have one
     fixed_frame: int | None = None  # gauge frame; None = smallest stored translation
-    # Early stopping: stop after an accepted step whose relative decrease is below this. On the bench scenes the
-    # poses and depths vs ground truth are best after 2-4 iterations and then get slightly WORSE while the
-    # objective creeps down its last 0.1 % (the predictions' noise gets fitted; BENCHMARKS.md, per-iteration
-    # table). 1e-2 stops there; use ~1e-6 to converge the objective itself.
+    # early stop after an accepted step whose relative decrease is below this: poses and depths against ground
+    # truth are best after a few iterations, later ones fit the predictions' noise (`benchmarks/align_lm.py
+    # --per-iter`); use ~1e-6 to converge the objective itself
     rtol: float = 1e-2
     max_depth_step: float | None = 1.0  # per-pixel trust region on the log-depth step (lm_schur.lm_direction)
     max_rejects: int = 5  # stop after this many consecutive rejected steps (round-off floor reached)
-    # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the solver's temporaries; the
-    # step does not depend on it (up to float summation order). room_orbit (144 x 256, 20 slots), stride 2:
-    # 39 / 79 / 134 MB of step temporaries at 8192 / 18432 / 36864 (6 / 2 / 1 bands per frame), and the step
-    # ~20 % faster at 18432 than at 8192 (fewer, larger kernels), no faster per whole frame
+    # pixels per row band in the per-frame scans (lm_schur.lm_direction): bounds the step's temporaries (the step
+    # does not depend on it); larger bands are faster up to about two per frame (`benchmarks/align_lm.py`)
     tile_pixels: int | None = 18432
     # frames scanned in up to this many groups by occurrence count, each with only the slots it needs
-    # (lm_blocks.occurrence_groups; 1 = one scan with the largest count for every frame). room_orbit LM step,
-    # side by side: 3.44 s with one group, 2.87 s with 2, 2.54 s with 3
+    # (lm_blocks.occurrence_groups; 1 = one scan with the largest count): fewer padded slots, a faster step
     max_groups: int = 3
     # camera Hessian from every hessian_stride-th pixel row and column (lm_schur.lm_direction ``stride``: an
-    # inexact-Newton step with the exact gradient, depth back-substitution and model decrease; 1 = the exact
-    # GN step). room_orbit step, side by side: 3.2-3.9 s at 1, 2.6-2.8 s at 2, 2.3-2.5 s at 3; the three bench
-    # scenes' iterations, ATE and AbsRel unchanged at 2 (BENCHMARKS.md, session 9)
+    # inexact-Newton step with the exact gradient, back-substitution and model decrease; 1 = the exact GN step):
+    # a faster step, the same iterations and accuracy at 2 (`benchmarks/align_e2e.py --solver lm`)
     hessian_stride: int = 2
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow"), extra_cpu_options=_LM_CPU, persist=True)
-def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
+@dataclasses.dataclass(frozen=True)
+class _Kernel:
+    """The static part of the LM programs (hashable)."""
+
+    cfg: AlignConfig
+    with_flow: bool
+    step: StepOptions
+
+
+@tuned_jit(static_argnames=("kernel",), extra_cpu_options=_LM_CPU, persist=True)
+def _evaluate(params, data, kernel: _Kernel, gated):
     """(objective with the held gate, official objective, flow_i + flow_j, kept flow elements (2,), terms).
 
     The kept counts are the flow normalisers at ``params``: `_step` linearises there with them (they are a
     by-product of the objective, so the step does not run its own pass over the flows). ``terms``: the
     objective's terms (`objective.objective`), returned so the caller need not evaluate it once more."""
+    cfg, with_flow = kernel.cfg, kernel.with_flow
     total, terms = objective(params, data, cfg, epoch=cfg.flow_start_iter if with_flow else 0)
     base = terms["align_i"] + terms["align_j"] + cfg.temporal_smoothing_weight * terms["temporal"]
     kept = jnp.stack([terms["flow_kept_i"], terms["flow_kept_j"]])
@@ -115,127 +122,165 @@ def _evaluate(params, data, cfg: AlignConfig, with_flow: bool, gated):
     return held, total, flow, kept, terms
 
 
-@tuned_jit(static_argnames=("cfg", "with_flow", "max_dl", "tile", "groups", "stride"), extra_cpu_options=_LM_CPU,
-           persist=True)
-def _step(params, data, tab: Tables, lam, cfg: AlignConfig, with_flow: bool, fixed, eps, gated, kept,
-          max_dl=None, tile=None, groups=None, stride=1):
-    """One LM trial step; ``fixed`` = (pose_fixed (N,), depth_fixed (N,), focal_fixed ()) bool arrays;
-    ``kept`` (2,): the flow normalisers at ``params`` (from `_evaluate`)."""
-    pose_fixed, depth_fixed, focal_fixed = fixed
+def _all_finite(tree):
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+@tuned_jit(static_argnames=("kernel",), extra_cpu_options=_LM_CPU, persist=True)
+def _step(params, data, tab: Tables, lam, held: Held, eps, gated, kept, kernel: _Kernel):
+    """One LM trial step; ``held``: `Hold.arrays`; ``kept`` (2,): the flow normalisers at ``params`` (from
+    `_evaluate`). Returns (trial, model decrease, model value, ||dc||, max |dl|, trial all finite)."""
+    cfg = kernel.cfg
     st = decode(params, cfg.norm_pw_scale)
     fl = None
-    if with_flow:
+    if kernel.with_flow:
         scale = data.area * cfg.flow_loss_weight / jnp.maximum(kept, 1.0)
         fl = FlowLin(scale=jnp.where(gated, 0.0, scale).astype(params.log_depth.dtype), pxl_thre=cfg.pxl_thre)
-    dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, cfg.temporal_smoothing_weight,
-                                       cfg.translation_weight, eps, pose_fixed, max_dl, tile, depth_fixed,
-                                       focal_fixed, cfg.norm_pw_scale, groups, stride)
-    trial = retract(params, dc, dl, pose_fixed, cfg.norm_pw_scale)
-    trial = trial._replace(focals=jnp.where(focal_fixed, params.focals, trial.focals))
-    return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl))
-
-
-def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig = LMConfig(),
-             max_iters: int | None = None, verbose: bool = False, frozen_frames=None, freeze_focal: bool = False,
-             callback=None):
-    """Minimise the official objective from ``params`` with IRLS-LM. Returns ``(params, info)``.
-
-    ``frozen_frames``: frame indices (or an (N,) bool mask) whose pose AND depths are held at their values in
-    ``params`` (window-wise mode's overlap frames, preset frames); they also fix the rigid gauge, so no gauge
-    frame is held then. ``freeze_focal``: hold the (shared) focal (preset intrinsics).
-    ``callback(it, params, row)``: called after every iteration with the current (accepted) parameters and
-    that iteration's history row (dict), e.g. to log metrics per iteration or to show progress.
-
-    info: per iteration (numpy arrays) objective (held-gate value after the iteration), objective_official,
-    damping (lam used), accepted, rho, step_cam (||dc||), step_depth (max |dl|), pred (model decrease),
-    time (s since start); plus 'init_objective', 'fixed_frame', 'with_flow', 'n_cams', and 'final_objective' /
-    'final_terms' (the official objective and its terms at the returned parameters, as floats).
-    """
-    if params.focals.shape[0] != 1:
-        raise NotImplementedError("solve_lm: only a shared focal (AlignConfig.shared_focal=True) is supported")
+    dc, dl, pred, value = lm_direction(params, st, data, tab, fl, lam, eps, held, kernel.step)
+    trial = retract(params, dc, dl, held.pose, cfg.norm_pw_scale)
     n = params.poses.shape[0]
+    trial = trial._replace(focals=jnp.where(held.camera[6 * n], params.focals, trial.focals))
+    return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl)), \
+        _all_finite(trial)
+
+
+def lm_hold(params: AlignParams, cfg: AlignConfig, lm: LMConfig, hold: Hold | None = None) -> Hold:
+    """The hold `LMSolver` solves with: ``hold`` (default: nothing held) plus the gauge (`Hold.with_gauge`,
+    gauge frame ``lm.fixed_frame``)."""
+    n = params.poses.shape[0]
+    hold = Hold.frames(n) if hold is None else hold
+    if hold.n != n:
+        raise ValueError(f"LMSolver: the hold is for {hold.n} frames, the parameters have {n}")
+    return hold.with_gauge(params, cfg.norm_pw_scale, lm.fixed_frame)
+
+
+def _check(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig) -> bool:
+    """Shape checks; returns whether the flow term is minimised."""
+    if params.focals.shape[0] != 1:
+        raise NotImplementedError("LMSolver: only a shared focal (AlignConfig.shared_focal=True) is supported")
     e = int(np.asarray(data.valid).sum())
     if params.pw_poses.shape[0] != e:
-        raise ValueError(f"solve_lm: params have {params.pw_poses.shape[0]} pair poses but data has {e} edges")
+        raise ValueError(f"LMSolver: params have {params.pw_poses.shape[0]} pair poses but data has {e} edges")
     if params.log_depth.shape[1:] != data.pred_i.shape[1:3]:
-        raise ValueError(f"solve_lm: depth maps {params.log_depth.shape} do not match predictions "
+        raise ValueError(f"LMSolver: depth maps {params.log_depth.shape} do not match predictions "
                          f"{data.pred_i.shape}")
     with_flow = flow_enabled(data, cfg) if lm.with_flow is None else bool(lm.with_flow)
     if with_flow and not flow_enabled(data, cfg):
-        raise ValueError("solve_lm: with_flow=True but the data has no flows or flow_loss_weight is 0")
-    frozen = np.zeros(n, bool)
-    if frozen_frames is not None:
-        ff = np.asarray(frozen_frames)
-        if ff.dtype == bool:
-            if ff.shape != (n,):
-                raise ValueError(f"solve_lm: frozen_frames bool mask must be ({n},), got {ff.shape}")
-            frozen = ff.copy()
-        else:
-            ff = ff.astype(int).reshape(-1)
-            if ff.size and (ff.min() < 0 or ff.max() >= n):
-                raise ValueError(f"solve_lm: frozen_frames must be in 0..{n - 1}, got {ff.tolist()}")
-            frozen[ff] = True
-    fixed = lm.fixed_frame
-    if fixed is None:
-        fixed = int(np.argmin(np.abs(np.asarray(params.poses[:, 4:7])).sum(-1)))
-    if not 0 <= fixed < n:
-        raise ValueError(f"solve_lm: fixed_frame must be in 0..{n - 1}, got {fixed}")
-    pose_fixed = frozen if frozen.any() else np.arange(n) == fixed
-    fixed_arrays = (jnp.asarray(pose_fixed), jnp.asarray(frozen), jnp.asarray(bool(freeze_focal)))
+        raise ValueError("LMSolver: with_flow=True but the data has no flows or flow_loss_weight is 0")
+    return with_flow
+
+
+def _lm_loop(params, data, cfg: AlignConfig, lm: LMConfig, hold: Hold, with_flow: bool, max_iters: int,
+             verbose: bool, callback):
+    """The accept / damping loop. Returns (params, official objective, terms, history dict, stop reason)."""
     tab = build_tables(data.ei, data.ej, data.valid)
     groups = occurrence_groups(tab, lm.max_groups) if lm.max_groups > 1 else None
-    max_iters = lm.max_iters if max_iters is None else int(max_iters)
+    kernel = _Kernel(cfg, with_flow, StepOptions(w_t=cfg.temporal_smoothing_weight, tw=cfg.translation_weight,
+                                                  max_dl=lm.max_depth_step, tile_pixels=lm.tile_pixels,
+                                                  norm_pw_scale=cfg.norm_pw_scale, groups=groups,
+                                                  stride=lm.hessian_stride))
+    held = hold.arrays(params.pw_poses.shape[0])
     dt = params.log_depth.dtype
     eps = jnp.asarray(lm.eps, dt)
+    thre = with_flow and cfg.flow_loss_thre > 0
 
     def evaluate(p, gated):
-        h, o, fv, kept, terms = _evaluate(p, data, cfg, with_flow, gated)
+        h, o, fv, kept, terms = _evaluate(p, data, kernel, gated)
         return float(h), float(o), float(fv), kept, terms
 
     gated = False
     cur, off, fv, kept, terms = evaluate(params, gated)  # terms: the objective's terms at params
-    if with_flow and cfg.flow_loss_thre > 0 and fv > cfg.flow_loss_thre:
+    if thre and fv > cfg.flow_loss_thre:
         gated = True
         cur, off, _, _, terms = evaluate(params, gated)
     init = cur
-    lam, nu, rejects = lm.lam0, 2.0, 0
-    hist = {k: [] for k in ("objective", "objective_official", "damping", "accepted", "rho", "step_cam",
-                            "step_depth", "pred", "time")}
+    hist = {k: [] for k in LMHistory._fields[:-2]}
+    if not np.isfinite(cur):
+        return params, off, terms, hist, init, Stop.NON_FINITE
+    lam, nu, rejects, stop, bad = lm.lam0, 2.0, 0, Stop.MAX_ITERS, 0
     t0 = time.perf_counter()
     for it in range(max_iters):
-        trial, pred, _, sc, sd = _step(params, data, tab, jnp.asarray(lam, dt), cfg, with_flow, fixed_arrays, eps,
-                                       jnp.asarray(gated), kept, lm.max_depth_step, lm.tile_pixels, groups,
-                                       lm.hessian_stride)
-        new, new_off, new_fv, new_kept, new_terms = evaluate(trial, gated)
+        trial, pred, _, sc, sd, finite = _step(params, data, tab, jnp.asarray(lam, dt), held, eps,
+                                               jnp.asarray(gated), kept, kernel)
+        finite = bool(finite)
+        if finite:
+            new, new_off, new_fv, new_kept, new_terms = evaluate(trial, gated)
+            finite = bool(np.isfinite(new))
         pred = float(pred)
-        rho = (cur - new) / pred if pred > 0 else -1.0
-        ok = bool(np.isfinite(new) and new < cur and np.isfinite(rho))
+        rho = (cur - new) / pred if finite and pred > 0 else -1.0
+        ok = bool(finite and new < cur and np.isfinite(rho))
         hist["damping"].append(lam)
         if ok:
             rel = (cur - new) / max(abs(cur), 1e-30)
             params, cur, off, kept, terms = trial, new, new_off, new_kept, new_terms
             lam = lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu, rejects = 2.0, 0
-            if with_flow and cfg.flow_loss_thre > 0:
-                g_new = new_fv > cfg.flow_loss_thre
-                if g_new != gated:
-                    gated = g_new
-                    cur, off, _, _, terms = evaluate(params, gated)
-        else:
+            if thre and (new_fv > cfg.flow_loss_thre) != gated:
+                gated = not gated
+                cur, off, _, _, terms = evaluate(params, gated)
+        else:  # a rejected (or non-finite) trial: more damping, the iterate is kept
             lam, nu, rejects = lam * nu, nu * 2.0, rejects + 1
+        bad = 0 if finite else bad + 1
         for k, v in (("objective", cur), ("objective_official", off), ("accepted", ok), ("rho", rho),
                      ("step_cam", float(sc)), ("step_depth", float(sd)), ("pred", pred),
-                     ("time", time.perf_counter() - t0)):
+                     ("time", time.perf_counter() - t0), ("non_finite", not finite)):
             hist[k].append(v)
         if callback is not None:
             callback(it, params, {k: v[-1] for k, v in hist.items()})
         if verbose:
             print(f"lm it {it:3d} obj {cur:.8f} lam {hist['damping'][-1]:.2e} rho {rho:+.3f} "
                   f"{'acc' if ok else 'rej'} |dc| {float(sc):.2e} |dl| {float(sd):.2e}", flush=True)
-        if (ok and rel < lm.rtol) or lam > lm.lam_max or rejects >= lm.max_rejects:
-            break
-    info = {k: np.asarray(v) for k, v in hist.items()}
-    info.update(init_objective=init, fixed_frame=fixed if not frozen.any() else None,
-                frozen_frames=np.flatnonzero(frozen), with_flow=with_flow, n_cams=6 * n + 1 + 7 * e,
-                final_objective=off, final_terms={k: float(v) for k, v in terms.items()})
-    return params, info
+        if ok and rel < lm.rtol:
+            stop = Stop.CONVERGED
+        elif lam > lm.lam_max or rejects >= lm.max_rejects:
+            stop = Stop.NON_FINITE if bad == rejects else (Stop.DAMPING if lam > lm.lam_max else Stop.REJECTS)
+        else:
+            continue
+        break
+    return params, off, terms, hist, init, stop
+
+
+@dataclasses.dataclass(frozen=True)
+class LMSolver:
+    """IRLS + Levenberg-Marquardt with the depths eliminated (module docstring). ``max_iters`` overrides
+    ``lm.max_iters``; ``verbose`` prints every iteration."""
+
+    lm: LMConfig = LMConfig()
+    max_iters: int | None = None
+    verbose: bool = False
+
+    name = "lm"
+
+    def solve(self, params0: AlignParams, problem: Problem, hold: Hold | None = None, callback=None) -> Solution:
+        """Minimise the official objective from ``params0`` with ``hold``'s coordinates held (plus the gauge,
+        `lm_hold`). The parameters returned are finite: a non-finite trial is rejected like an uphill one
+        (more damping), and a start with a non-finite objective or only non-finite trials stops with
+        ``Stop.NON_FINITE`` at the last finite iterate. ``callback(it, params, row)``: after every iteration
+        with the current (accepted) parameters and that iteration's history row (dict)."""
+        data, cfg = problem.data, problem.cfg
+        with_flow = _check(params0, data, cfg, self.lm)
+        hold = lm_hold(params0, cfg, self.lm, hold)
+        max_iters = self.lm.max_iters if self.max_iters is None else int(self.max_iters)
+        params, off, terms, hist, init, stop = _lm_loop(params0, data, cfg, self.lm, hold, with_flow, max_iters,
+                                                        self.verbose, callback)
+        e = params0.pw_poses.shape[0]
+        history = LMHistory(**{k: np.asarray(v) for k, v in hist.items()}, init_objective=init,
+                            n_cams=6 * hold.n + 1 + 7 * e)
+        return Solution(params=params, objective=off, terms={k: float(v) for k, v in terms.items()},
+                        history=history, stop=stop, hold=hold, with_flow=with_flow)
+
+
+def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig = LMConfig(),
+             max_iters: int | None = None, verbose: bool = False, frozen_frames=None, freeze_focal: bool = False,
+             callback=None, hold: Hold | None = None) -> tuple[AlignParams, dict]:
+    """`LMSolver` as a function: ``(params, info)`` with the history's fields, 'init_objective', 'n_cams',
+    'fixed_frame' (the gauge frame, None when held poses fix it), 'frozen_frames', 'with_flow', 'stop',
+    'final_objective' / 'final_terms'. ``frozen_frames`` / ``freeze_focal``: ``Hold.frames`` shorthands."""
+    if hold is None:
+        hold = Hold.frames(params.poses.shape[0], frozen=frozen_frames, focal=freeze_focal,
+                           name="solve_lm: frozen_frames")
+    sol = LMSolver(lm, max_iters, verbose).solve(params, Problem(data, cfg), hold, callback=callback)
+    info = sol.history._asdict()
+    info.update(fixed_frame=sol.hold.gauge_frame, frozen_frames=np.flatnonzero(sol.hold.depth_fixed),
+                with_flow=sol.with_flow, stop=sol.stop, final_objective=sol.objective, final_terms=sol.terms)
+    return sol.params, info

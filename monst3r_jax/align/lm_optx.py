@@ -25,6 +25,8 @@ thousand pixels). The structured IRLS/Schur solver (`lm.py`) is the fast default
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -33,8 +35,10 @@ import numpy as np
 import optimistix as optx
 
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams, cam_to_world, intrinsics, pair_transforms, principal_point
+from monst3r_jax.align.solution import OptxHistory, Problem, Solution, Stop
 from monst3r_jax.geometry.camera import depth_to_points, transform_points
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.robust import smooth_l1
@@ -152,3 +156,32 @@ def solve_lm_optx(params: AlignParams, data: AlignData, cfg: AlignConfig, solver
         cur = new
     return params, {"objective": np.asarray(hist), "inner_steps": np.asarray(steps), "inner_results": results,
                     "with_flow": with_flow}
+
+
+@dataclasses.dataclass(frozen=True)
+class OptxSolver:
+    """`solve_lm_optx` as a solver object (a reference for small problems; it holds no coordinates: the
+    null directions are handled by its rank-revealing linear solves)."""
+
+    inner: str = "gauss_newton"  # or 'lm'
+    outer_iters: int = 20
+    inner_steps: int = 5
+    rtol: float = 1e-6
+    eps: float = 1e-6
+    with_flow: bool | None = None
+
+    name = "optx"
+
+    def solve(self, params0: AlignParams, problem: Problem, hold: Hold | None = None) -> Solution:
+        data, cfg = problem.data, problem.cfg
+        if hold is not None and hold.any_values:
+            raise NotImplementedError("OptxSolver: held values are not supported (use LMSolver or AdamSolver)")
+        p, info = solve_lm_optx(params0, data, cfg, self.inner, self.outer_iters, self.inner_steps, self.rtol,
+                                self.eps, self.with_flow)
+        wf = info["with_flow"]
+        total, terms = objective(p, data, cfg, epoch=cfg.flow_start_iter if wf else 0)
+        obj = info["objective"]
+        stop = Stop.CONVERGED if len(obj) < self.outer_iters + 1 else Stop.MAX_ITERS
+        return Solution(params=p, objective=float(total), terms={k: float(v) for k, v in terms.items()},
+                        history=OptxHistory(obj, info["inner_steps"], info["inner_results"]), stop=stop,
+                        hold=Hold.frames(params0.poses.shape[0]) if hold is None else hold, with_flow=wf)

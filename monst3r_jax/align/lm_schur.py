@@ -8,8 +8,8 @@ Full system, unknowns = depths (N P, diagonal block ``Hdd``) and cameras c (K = 
 ``S = Hcc - Hcd Hdd^-1 Hdc`` is accumulated frame by frame (``lax.scan`` over frames: the per-frame cross
 block B_n (P, Kn) against the frame's local camera slots is built, reduced to B_n^T Hdd^-1 B_n and
 scattered; nothing larger than one frame's occurrences is alive), then the raw log-scale coordinates are
-applied (T = diag(I, P), P = I - 11^T/E on the sigma entries), the gauge (pose of ``fixed_frame`` and
-sigma_0: the objective is invariant to a rigid world motion and to a common sigma shift) is removed, and
+applied (T = diag(I, P), P = I - 11^T/E on the sigma entries), the held coordinates (`hold.Hold`: the gauge
+and any held values) are removed, and
 the dense K x K system is solved by Cholesky. A second scan back-substitutes the depths.
 
 Default (``stride`` 2, `lm.LMConfig.hessian_stride`): S and the camera blocks come from every 2nd pixel row
@@ -26,29 +26,27 @@ of a frame pair (``Tables.uo``); all per-pixel arrays are pixel-last, so contrac
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from monst3r_jax.align.hold import Held
 from monst3r_jax.align.lm_blocks import (
     ALIGN_C,
     ALIGN_CC,
-    FlowLin,
     LinState,
     Tables,
     align_lin,
     cross3,
     dot3,
-    flow_blocks,
-    flow_expansion,
-    flow_grad7,
-    flow_rows,
     n_cams,
     row_tile,
     temporal_blocks,
 )
+from monst3r_jax.align.lm_flow import FlowLin, flow_blocks, flow_expansion, flow_grad7, flow_rows
 from monst3r_jax.align.objective import AlignData
 from monst3r_jax.jit import materialize
 
@@ -69,6 +67,31 @@ def _depth_terms(al, ft):
         Hdd = Hdd + jnp.sum(ft.w * ft.Jd * ft.Jd, (0, 1))
         gd = gd + jnp.sum(ft.w * ft.Jd * ft.d, (0, 1))
     return Hdd, gd
+
+
+def _frame_flow(n, ft, fl: FlowLin, tab: Tables, x, sub, ratio, ps: int, pose_n, fi: int, o, dt):
+    """The flow term's share of `_frame_system`: ((camera block, gradient, reduced gradient, idx), own-slot
+    cross rows (7, P_s), other-pose cross columns (6U, P_s), their indices (6U,), model value)."""
+    d_ = ft.w.shape[0]
+    wd = ft.w * ft.d
+    wdr = ft.w * (ft.d - ft.Jd * x)
+    g7 = jnp.einsum("dai,dik->dka", ft.E, flow_grad7(ft.fac, ((wd[:, 0], wd[:, 1]), (wdr[:, 0], wdr[:, 1]))))
+    J7 = materialize(flow_rows(ft.fac, sub), jnp.asarray(n) >= 0)  # (D, 7, 2 P_s): one buffer, 3 consumers
+    H7 = jnp.einsum("dip,djp->dij", J7 * sub(ft.w).reshape(d_, 1, -1), J7) * ratio
+    Hb = jnp.einsum("dai,dij,dbj->dab", ft.E, H7, ft.E)
+    # sum over the two flow components as two lane slices (a size-2 middle-axis reduction is slow)
+    wjd = sub(ft.w * ft.Jd)
+    h7 = J7[..., :ps] * wjd[:, None, 0] + J7[..., ps:] * wjd[:, None, 1]  # (D, 7, P_s)
+    hf = jnp.concatenate([h7[:, :6], jnp.einsum("dai,dip->dap", ft.E[:, 6:], h7)], 1)  # (D, 13, P_s)
+    oth = 6 * o[:, None] + jnp.arange(6)  # (D, 6)
+    ib = jnp.concatenate([jnp.broadcast_to(pose_n, (d_, 6)), oth, jnp.full((d_, 1), fi)], -1)
+    own = jnp.concatenate([jnp.sum(hf[:, :6], 0), jnp.sum(hf[:, 12:], 0)], 0)
+    u_ = tab.uo.shape[1]
+    onehot = (tab.slot[n][None, :] == jnp.arange(u_)[:, None]).astype(dt)  # (U, D)
+    col = jnp.einsum("ud,dkp->ukp", onehot, hf[:, 6:12]).reshape(-1, ps)
+    ibx = (6 * tab.uo[n][:, None] + jnp.arange(6)).reshape(-1)
+    value = jnp.sum(ft.loss * fl.scale[tab.v[n]][:, None, None])
+    return (Hb, g7[:, 0], g7[:, 1], ib), own, col, ibx, value
 
 
 def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, eps, inv_hdd, rows=None,
@@ -136,26 +159,15 @@ def _frame_system(n, ld, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     idxB = [own_idx, pair_idx.reshape(-1)]
     value = jnp.sum(al.val)
     if ft is not None:
-        wd = ft.w * ft.d
-        wdr = ft.w * (ft.d - ft.Jd * x)
-        g7 = jnp.einsum("dai,dik->dka", ft.E, flow_grad7(ft.fac, ((wd[:, 0], wd[:, 1]), (wdr[:, 0], wdr[:, 1]))))
-        gc.append(g7[:, 0])
-        gr.append(g7[:, 1])
-        J7 = materialize(flow_rows(ft.fac, sub), jnp.asarray(n) >= 0)  # (D, 7, 2 P_s): one buffer, 3 consumers
-        H7 = jnp.einsum("dip,djp->dij", J7 * sub(ft.w).reshape(d_, 1, -1), J7) * ratio
-        Hc.append(jnp.einsum("dai,dij,dbj->dab", ft.E, H7, ft.E))
-        # sum over the two flow components as two lane slices (a size-2 middle-axis reduction is slow)
-        wjd = sub(ft.w * ft.Jd)
-        h7 = J7[..., :ps] * wjd[:, None, 0] + J7[..., ps:] * wjd[:, None, 1]  # (D, 7, P_s)
-        hf = jnp.concatenate([h7[:, :6], jnp.einsum("dai,dip->dap", ft.E[:, 6:], h7)], 1)  # (D, 13, P_s)
-        oth = 6 * o[:, None] + jnp.arange(6)  # (D, 6)
-        idx.append(jnp.concatenate([jnp.broadcast_to(pose_n, (d_, 6)), oth, jnp.full((d_, 1), fi)], -1))
-        own = own + jnp.concatenate([jnp.sum(hf[:, :6], 0), jnp.sum(hf[:, 12:], 0)], 0)
-        u_ = tab.uo.shape[1]
-        onehot = (tab.slot[n][None, :] == jnp.arange(u_)[:, None]).astype(dt)  # (U, D)
-        cols.append(jnp.einsum("ud,dkp->ukp", onehot, hf[:, 6:12]).reshape(-1, ps))
-        idxB.append((6 * tab.uo[n][:, None] + jnp.arange(6)).reshape(-1))
-        value = value + jnp.sum(ft.loss * fl.scale[tab.v[n]][:, None, None])
+        (hb, g0, g1, ib), own_f, col, ibx, val = _frame_flow(n, ft, fl, tab, x, sub, ratio, ps, pose_n, fi, o, dt)
+        Hc.append(hb)
+        gc.append(g0)
+        gr.append(g1)
+        idx.append(ib)
+        own = own + own_f
+        cols.append(col)
+        idxB.append(ibx)
+        value = value + val
     Bt = jnp.concatenate([own] + cols, 0)
     return list(zip(Hc, gc, gr, idx)), Bt, sub(inv) * ratio, jnp.concatenate(idxB), value
 
@@ -208,86 +220,26 @@ def _inv_damped(Hdd, lam):
     return jnp.where(pos, 1.0 / jnp.where(pos, Hdd * (1.0 + lam), 1.0), 0.0)
 
 
-def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, lam,
-                 w_t: float, tw: float, eps, pose_fixed, max_dl: float | None = None,
-                 tile_pixels: int | None = None, depth_fixed=None, focal_fixed=None, norm_pw_scale: bool = True,
-                 groups: tuple | None = None, stride: int = 1):
-    """Solve the damped IRLS-GN system. Returns (dc_raw (K,), dl (N,H,W), pred (model decrease x A),
-    value (IRLS model value x A at the current iterate)).
-
-    ``max_dl``: optional per-pixel trust region on the back-substituted log-depth step (|dl| clipped).
-    The GN model is linear in log-depth while the alignment residual is linear in depth, so pixels with a
-    residual much larger than their depth (outliers) get steps of e^10 that no damping of the camera
-    system fixes; clipping them keeps the rest of the step acceptable (then ``pred`` is approximate).
-
-    ``pose_fixed`` (N,) bool: frames whose pose is held (the gauge frame, or frozen frames); ``depth_fixed``
-    (N,) bool: frames whose depths are held (their pixels are constants: not eliminated, dl = 0);
-    ``focal_fixed``: hold the focal.
-    ``norm_pw_scale`` (as in `decode`): with the official geometric-mean normalisation a common shift of the
-    raw log-scales is a null direction of the parameterisation (projected out, sigma_0 held). Without it the
-    raw log-scales are the effective ones: sigma_0 is then held only while no depth is frozen (a free global
-    scale); with frozen depths the common scale is a real unknown and stays free.
-
-    ``tile_pixels``: both scans run over (frame, row band) with at most this many pixels per band (every
-    quantity is per pixel or a sum over pixels, so the result does not depend on it); it bounds the live
-    per-pixel temporaries, i.e. the solver's peak memory beyond the data. None = whole frames.
-
-    ``groups`` (`occurrence_groups`, static): frames scanned together with only as many occurrence slots as
-    the group needs (frames at the ends of a sliding-window graph have far fewer pairs than D); the step is
-    the same up to float summation order. None = one scan over every frame with D slots.
-
-    ``stride`` (static): the camera Hessian (the camera blocks and the Schur product over the eliminated
-    depths) from the pixels of every stride-th row and column only, scaled by the pixel ratio; the gradient,
-    the reduced gradient and the depth back-substitution stay exact. This is an inexact-Newton (subsampled
-    Hessian) step: the camera system is the exact Schur complement of a subsampled problem (positive
-    semi-definite by construction), the LM fixed point (zero gradient) is the one of the full problem, and
-    ``pred`` is the exact model decrease of the step taken (computed matrix-free in the back-substitution),
-    so the accept / damping logic sees the true model. The Hessian is a smooth sum over ~37 k pixels per
-    frame, so a regular sub-grid estimates it closely while its cost (the cross block and its Gram product,
-    most of the step) falls by stride^2."""
-    N, h, w = params.log_depth.shape
-    E = params.pw_poses.shape[0]
-    K = n_cams(N, E)
-    dt = params.log_depth.dtype
+def _scan_plan(tab: Tables, groups, N: int, h: int, w: int, tile_pixels):
+    """Row bands and, per occurrence group, its slot-sliced tables and scan inputs (frame, first row, band).
+    Returns (band height, bands per frame, groups, [(tables, xs)])."""
     hr = row_tile(h, w, tile_pixels)
     nt = h // hr
-    ld = params.log_depth.reshape(N * nt, hr * w)  # row bands of each frame, frame-major
-    A = data.area.astype(dt)
-    dfix = jnp.zeros(N, bool) if depth_fixed is None else jnp.asarray(depth_fixed, bool)
     if groups is None:
         groups = ((tab.e.shape[1], tab.uo.shape[1], tuple(range(N))),)
-    # per group: its slot-sliced tables and scan inputs (frame, first row, band index)
     scans = []
     for d_g, u_g, frames in groups:
         tg = tab._replace(e=tab.e[:, :d_g], v=tab.v[:, :d_g], o=tab.o[:, :d_g], ok=tab.ok[:, :d_g],
                           slot=tab.slot[:, :d_g], uo=tab.uo[:, :u_g])
         band = np.asarray([f * nt + b for f in frames for b in range(nt)], np.int32)  # (bands,) frame-major
         scans.append((tg, (jnp.asarray(band // nt), jnp.asarray((band % nt) * hr), jnp.asarray(band))))
+    return hr, nt, groups, scans
 
-    def inv_hdd(Hdd, n):  # frozen depths: nothing to eliminate
-        return jnp.where(dfix[n], 0.0, _inv_damped(Hdd, lam))
 
-    def body(tg, carry, x):
-        Hcc, gc, gr, Ss, val = carry
-        n, r, k = x
-        blocks, Bt, wB, idxB, v = _frame_system(n, ld[k], st, data, tg, fl, eps,
-                                                functools.partial(inv_hdd, n=n), (r, hr), stride)
-        Hcc, (gc, gr) = _scatter(Hcc, (gc, gr), blocks)
-        Ss = Ss.at[idxB[:, None], idxB[None, :]].add((Bt * wB[None]) @ Bt.T)
-        return (Hcc, gc, gr, Ss, val + v), None
-
-    z = jnp.zeros((K, K), dt)
-    zk = jnp.zeros((K,), dt)
-    carry = (z, zk, zk, z, jnp.zeros((), dt))
-    for tg, xs in scans:
-        carry, _ = jax.lax.scan(functools.partial(body, tg), carry, xs)
-    Hcc, gc, gr, Ss, value = carry
-    Ht, gt, vt = temporal_blocks(st, A * w_t, tw, eps)
-    tidx = jnp.concatenate([6 * jnp.arange(N - 1)[:, None] + jnp.arange(6),
-                            6 * jnp.arange(1, N)[:, None] + jnp.arange(6)], -1)
-    Hcc, (gc, gr) = _scatter(Hcc, (gc, gr), [(Ht, gt, gt, tidx)])
-    value = value + jnp.sum(vt)
-
+def _camera_solve(Hcc, Ss, gc, gr, lam, held: Held, N: int, E: int, norm_pw_scale: bool):
+    """The damped reduced camera system in raw log-scale coordinates, held coordinates removed, by Cholesky.
+    Returns (dc (K,), dc through the scale projection (K,), projected gradient (K,))."""
+    dt = Hcc.dtype
     sidx = 6 * N + 1 + 7 * jnp.arange(E) + 6
 
     def proj_vec(v):  # P on the sigma entries
@@ -307,24 +259,93 @@ def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin
     S = proj_mat(Hcc - Ss) + jnp.diag(lam * Dc)
     g_raw = proj_vec(gc)
     rhs = proj_vec(gr)
-    fixed = jnp.concatenate([jnp.repeat(jnp.asarray(pose_fixed, bool), 6),
-                             jnp.asarray(False if focal_fixed is None else focal_fixed, bool)[None],
-                             jnp.zeros(7 * E, bool)])
-    fixed = fixed.at[sidx[0]].set(True if norm_pw_scale else ~jnp.any(dfix))
+    fixed = jnp.asarray(held.camera, bool)
     S = jnp.where(fixed[:, None] | fixed[None, :], 0.0, S) + jnp.diag(fixed.astype(dt))
     rhs = jnp.where(fixed, 0.0, rhs)
     S = 0.5 * (S + S.T)
     L = jnp.linalg.cholesky(S)
     dc = -jax.scipy.linalg.cho_solve((L, True), rhs)
-    dc_eff = proj_vec(dc)
+    return dc, proj_vec(dc), g_raw
+
+
+@dataclasses.dataclass(frozen=True)
+class StepOptions:
+    """The static part of `lm_direction` (hashable): weights and the shape of the scans.
+
+    ``w_t`` / ``tw``: temporal smoothing weight and translation weight (`AlignConfig`); ``max_dl``,
+    ``tile_pixels``, ``norm_pw_scale``, ``groups``, ``stride``: see `lm_direction`."""
+
+    w_t: float
+    tw: float
+    max_dl: float | None = None
+    tile_pixels: int | None = None
+    norm_pw_scale: bool = True
+    groups: tuple | None = None
+    stride: int = 1
+
+
+def lm_direction(params, st: LinState, data: AlignData, tab: Tables, fl: FlowLin | None, lam, eps, held: Held,
+                 opts: StepOptions):
+    """Solve the damped IRLS-GN system. Returns (dc_raw (K,), dl (N,H,W), pred (model decrease x A),
+    value (IRLS model value x A at the current iterate)).
+
+    ``held`` (`hold.Held`): held poses (N,), held depths (N,: not eliminated, dl = 0) and held camera-vector
+    entries (K,) of one `hold.Hold` (gauge and held values). ``opts`` (`StepOptions`, static): the rest.
+    ``max_dl``: per-pixel trust region on the back-substituted log-depth step (|dl| clipped): outlier pixels
+    (residual >> depth) get log-depth steps no camera damping fixes; clipping keeps the rest acceptable.
+    ``norm_pw_scale`` (as in `decode`): the common raw log-scale shift is projected out (`Hold` holds sigma_0).
+
+    ``tile_pixels``: both scans run over (frame, row band) with at most this many pixels per band (the result
+    does not depend on it); it bounds the live per-pixel temporaries. None = whole frames.
+
+    ``groups`` (`occurrence_groups`): frames scanned together with only the occurrence slots they need (the
+    same step up to float summation order); None = one scan over every frame with D slots.
+
+    ``stride``: the camera Hessian (camera blocks and the Schur product) from the pixels of every stride-th
+    row and column, scaled by the pixel ratio; gradient, reduced gradient and back-substitution stay exact:
+    an inexact-Newton step with the full problem's fixed point, and ``pred`` the exact model decrease of the
+    step taken (matrix-free), so the accept / damping logic sees the true model."""
+    N, h, w = params.log_depth.shape
+    E = params.pw_poses.shape[0]
+    K = n_cams(N, E)
+    dt = params.log_depth.dtype
+    hr, nt, groups, scans = _scan_plan(tab, opts.groups, N, h, w, opts.tile_pixels)
+    ld = params.log_depth.reshape(N * nt, hr * w)  # row bands of each frame, frame-major
+    A = data.area.astype(dt)
+    dfix = jnp.asarray(held.depth, bool)
+
+    def inv_hdd(Hdd, n):  # frozen depths: nothing to eliminate
+        return jnp.where(dfix[n], 0.0, _inv_damped(Hdd, lam))
+
+    def body(tg, carry, x):
+        Hcc, gc, gr, Ss, val = carry
+        n, r, k = x
+        blocks, Bt, wB, idxB, v = _frame_system(n, ld[k], st, data, tg, fl, eps,
+                                                functools.partial(inv_hdd, n=n), (r, hr), opts.stride)
+        Hcc, (gc, gr) = _scatter(Hcc, (gc, gr), blocks)
+        Ss = Ss.at[idxB[:, None], idxB[None, :]].add((Bt * wB[None]) @ Bt.T)
+        return (Hcc, gc, gr, Ss, val + v), None
+
+    z = jnp.zeros((K, K), dt)
+    zk = jnp.zeros((K,), dt)
+    carry = (z, zk, zk, z, jnp.zeros((), dt))
+    for tg, xs in scans:
+        carry, _ = jax.lax.scan(functools.partial(body, tg), carry, xs)
+    Hcc, gc, gr, Ss, value = carry
+    Ht, gt, vt = temporal_blocks(st, A * opts.w_t, opts.tw, eps)
+    tidx = jnp.concatenate([6 * jnp.arange(N - 1)[:, None] + jnp.arange(6),
+                            6 * jnp.arange(1, N)[:, None] + jnp.arange(6)], -1)
+    Hcc, (gc, gr) = _scatter(Hcc, (gc, gr), [(Ht, gt, gt, tidx)])
+    value = value + jnp.sum(vt)
+    dc, dc_eff, g_raw = _camera_solve(Hcc, Ss, gc, gr, lam, held, N, E, opts.norm_pw_scale)
 
     def back(tg, carry, x):
         gdl, qdl = carry
         n, r, k = x
         Hdd, gd, bdc, jj = _frame_backsub(n, ld[k], st, data, tg, fl, eps, dc_eff, (r, hr))
         dl = -inv_hdd(Hdd, n) * (gd + bdc)
-        if max_dl is not None:
-            dl = jnp.clip(dl, -max_dl, max_dl)
+        if opts.max_dl is not None:
+            dl = jnp.clip(dl, -opts.max_dl, opts.max_dl)
         # sum_k w_k (J_k dz)^2 over the band's residuals, dz = (dl, dc): (J_c dc)^2 + 2 dl Hdc dc + dl^2 Hdd
         return (gdl + jnp.sum(gd * dl), qdl + jnp.sum(jj + dl * (2.0 * bdc + Hdd * dl))), dl
 

@@ -196,7 +196,7 @@ def mst_init(pairs: PairsData, cfg: AlignConfig | None = None, parity: bool = Tr
 @functools.partial(tuned_jit, static_argnames=("chunk",), tuned=False, persist=True)
 def _pair_registration(pts1, world, ei, conf1, chunk: int):
     """Weighted Sim(3) of every edge's view-1 points onto its frame's world points, ``chunk`` edges at a time
-    (a vmap over all E edges held ~5 (E, P, 3) temporaries: +440 MB on room_orbit)."""
+    (a vmap over all E edges holds ~5 (E, P, 3) temporaries)."""
     e = pts1.shape[0]
     ep = -(-e // chunk) * chunk
     rows = jnp.minimum(jnp.arange(ep), e - 1).reshape(-1, chunk)  # padding repeats the last edge (dropped)

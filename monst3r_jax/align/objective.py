@@ -51,7 +51,7 @@ class AlignData(NamedTuple):
     pred_i: jnp.ndarray  # (E, H, W, 3) frame i in the pair frame
     pred_j: jnp.ndarray  # (E, H, W, 3) frame j in the pair frame
     # raw confidences, shared with the pairs' arrays; the alignment weights are their logs, taken where they are
-    # used (a stored ln-conf copy cost 53 MB of the room_orbit peak for a few ms of logs per pass)
+    # used (a stored ln-conf copy costs an (E, H, W) array of peak memory for a few ms of logs per pass)
     conf_i: jnp.ndarray  # (E, H, W) conf1
     conf_j: jnp.ndarray  # (E, H, W) conf2
     valid: jnp.ndarray  # (Ep,) bool, False on padding

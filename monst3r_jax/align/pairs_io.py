@@ -129,8 +129,8 @@ class PairsData:
 def _read_aligned(z, key: str, raw) -> np.ndarray:
     """One npz member read straight into a 64-byte aligned buffer (see utils.aligned_empty: the alignment
     then shares it with XLA:CPU instead of copying). A stored (uncompressed) member is read from its offset
-    in the file ``raw`` (unbuffered): zipfile's reader would copy it through its buffers and CRC it, 0.5-0.9 s
-    for room_orbit's 227 MB (the npy header's shape and dtype still bound what is read). Anything else
+    in the file ``raw`` (unbuffered): zipfile's reader would copy it through its buffers and CRC it, ~3 s/GB
+    (the npy header's shape and dtype still bound what is read). Anything else
     (compressed, Fortran order, objects) goes through numpy's reader."""
     try:
         info = z.zip.getinfo(key + ".npy")

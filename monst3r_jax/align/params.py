@@ -16,8 +16,8 @@ Pair scale: ``s_e = exp(sigma_e) * exp(ln 0.5 - mean(sigma))`` when ``norm_pw_sc
 normaliser is computed from the current parameters, so gradients flow through the mean. ``P_e`` is the
 4x4 ``[s_e R_e | s_e T_e]`` (rotation and translation rows are both scaled).
 
-Freezing: a ``frozen`` pytree of the same structure with boolean leaves broadcastable to each leaf
-(e.g. ``(N, 1)`` per-frame for poses) marks entries the solver must not change (``freeze_mask``).
+Held coordinates (frozen frames, a held focal, the gauge): `hold.Hold`, which also gives the boolean pytree
+of the same structure (``Hold.freeze_tree``) that a first-order solver masks its steps with.
 """
 
 from __future__ import annotations
@@ -171,7 +171,7 @@ def set_frames(params: AlignParams, frames, c2w=None, focals=None, depth=None) -
     """Preset values of some frames (official preset_pose / preset_intrinsics / preset_depthmap).
 
     frames: (K,) indices; c2w (K, 4, 4); focals (K,) pixels (a shared focal takes their mean);
-    depth (K, H, W). Combine with :func:`freeze_mask` to keep them fixed; the official preset_pose also
+    depth (K, H, W). Combine with a `hold.Hold` to keep them fixed; the official preset_pose also
     turns the pair-scale normalisation off (``AlignConfig(norm_pw_scale=False)``).
     """
     idx = jnp.asarray(frames, jnp.int32).reshape(-1)
@@ -187,37 +187,3 @@ def set_frames(params: AlignParams, frames, c2w=None, focals=None, depth=None) -
     if depth is not None:
         out = out._replace(log_depth=out.log_depth.at[idx].set(jnp.log(jnp.asarray(depth, jnp.float32))))
     return out
-
-
-def freeze_mask(params: AlignParams, poses=None, focals: bool = False, depths=None,
-                pw_poses: bool = False) -> AlignParams:
-    """Boolean pytree (True = frozen) for the solver.
-
-    Args:
-      poses, depths: None (all free), True (all frozen), or frame indices / an (N,) bool mask to freeze.
-      focals, pw_poses: freeze all focals / all pair poses.
-    """
-    n = params.poses.shape[0]
-
-    def frames(sel) -> np.ndarray:
-        m = np.zeros(n, bool)
-        if sel is None or sel is False:
-            return m
-        if sel is True:
-            return ~m
-        sel = np.asarray(sel)
-        if sel.dtype == bool:
-            if sel.shape != (n,):
-                raise ValueError(f"freeze_mask: bool frame mask must be ({n},), got {sel.shape}")
-            return sel.copy()
-        if sel.size and (sel.min() < 0 or sel.max() >= n):
-            raise ValueError(f"freeze_mask: frame indices must be in 0..{n - 1}, got {sel.tolist()}")
-        m[sel.astype(int)] = True
-        return m
-
-    return AlignParams(
-        pw_poses=jnp.full((1, 1), bool(pw_poses)),
-        log_depth=jnp.asarray(frames(depths))[:, None, None],
-        poses=jnp.asarray(frames(poses))[:, None],
-        focals=jnp.full((1,), bool(focals)),
-    )

@@ -18,20 +18,23 @@ Initialisation: the MST init runs once on the whole graph (as the official). Wha
   Procrustes of pred1 onto the window's current world points, so the window starts self-consistent.
 
 Pair-scale gauge. With frozen frames the world scale is fixed, so the pair scales' common factor is a
-physical unknown: such windows run with norm_pw_scale off (the exact objective) for both solvers; the LM
-(``lm_schur.lm_direction``) then leaves the common log-scale free (it holds sigma_0 only while no depth is
-frozen). Windows without frozen frames keep the official normalisation (geometric mean 0.5).
+physical unknown: such windows run with norm_pw_scale off (the exact objective) for both solvers, and the
+window's `hold.Hold` leaves the common log-scale free (the LM and the implicit adjoint read it from there).
+Windows without frozen frames keep the official normalisation (geometric mean 0.5).
 
-Continuation (``prev_output``): the last K = int(ws * ratio) frames of a previous output folder are frames
-0..K-1 of ``pairs`` (the official prepends them to the new clip); their pose, depth and focal (mean of fx,
-fy over the rows) are preset and frozen in every window, the focal too. The result reports exactly the
-folder's values for them (the solver only sees their float32 encoding).
+Continuation (``preset``, `result.Preset`; the CLI's ``--prev-output`` reads its last K = int(ws * ratio)
+frames from a previous output folder): they are frames 0..K-1 of ``pairs`` (the official prepends them to
+the new clip); their pose, depth and focal (mean of fx, fy over the rows) are preset and frozen in every
+window, the focal too. The result reports exactly the preset's values for them (the solver only sees their
+float32 encoding).
+
+Mask update: as in `api.global_align`, from the stitched solution, then (``resolve_masks``) the windows are
+solved once more from it with the updated static mask.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import NamedTuple
 
 import jax
@@ -39,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.mst import image_confidence, mst_init
 from monst3r_jax.align.objective import loss_report, make_align_data, objective
 from monst3r_jax.align.pairs_io import PairsData
@@ -47,12 +51,17 @@ from monst3r_jax.align.params import (
     FOCAL_BREAK,
     AlignParams,
     cam_to_world,
+    decoded,
     encode_params,
     encode_rigid,
-    freeze_mask,
 )
+from monst3r_jax.align.result import AlignHistory, AlignResult, Preset
+from monst3r_jax.align.solution import Problem, Stop
+from monst3r_jax.align.solvers import resolve_solver
+from monst3r_jax.align.stages import finalise, global_mask_update, prepare_flow_and_masks, run_solver, stage
 from monst3r_jax.geometry.procrustes import rigid_points_registration
 from monst3r_jax.geometry.rotation import rotmat_to_quat_xyzw, signed_log1p
+from monst3r_jax.geometry.unproject import unproject_np
 
 
 class Window(NamedTuple):
@@ -120,11 +129,10 @@ def sub_pairs(pairs: PairsData, start: int, end: int) -> tuple[PairsData, np.nda
 
 
 def _world_points(c2w, depth, f):
-    """(K,4,4), (K,H,W), scalar focal -> (K,H,W,3) world points (pp = (W/2, H/2), integer grid)."""
+    """(K,4,4), (K,H,W), scalar focal -> (K,H,W,3) world points, float64 (pp = (W/2, H/2), integer grid)."""
     k, h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    cam = np.stack([(u - w / 2) / f * depth, (v - h / 2) / f * depth, depth], -1)
-    return np.einsum("kij,khwj->khwi", c2w[:, :3, :3], cam) + c2w[:, None, None, :3, 3]
+    K = np.broadcast_to(np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]]), (k, 3, 3))
+    return unproject_np(np.asarray(depth, np.float64), K, np.asarray(c2w, np.float64))
 
 
 _batched_procrustes = jax.jit(jax.vmap(rigid_points_registration))
@@ -163,194 +171,209 @@ class _State:
     log_depth: np.ndarray  # (N, H, W)
     focals: np.ndarray  # (1,)
 
+    @classmethod
+    def of(cls, p) -> _State:
+        return cls(np.array(p.poses), np.array(p.log_depth), np.array(p.focals))
 
-def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, window_size: int | None = None,
-                          overlap_ratio: float | None = None, solver: str | None = None, parity: bool = False,
-                          dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,
-                          progress: bool = True, clean: bool = True, update_masks: bool = True,
-                          prev_output=None, keep_windows: bool = False,
-                          init_params: AlignParams | None = None, lm_config=None):
-    """Window-wise alignment (module docstring) -> ``api.AlignResult`` over all frames.
+    def copy(self) -> _State:
+        return _State(self.poses.copy(), self.log_depth.copy(), self.focals.copy())
 
-    Args:
-      window_size, overlap_ratio: default ``config.window_size`` / ``config.window_overlap_ratio``.
-      prev_output: a previous output folder (``outputs.read_output_folder``); its last int(ws * ratio) frames
-        are frames 0..K-1 of ``pairs`` (the images must match) and are preset + frozen.
-      keep_windows: store every window's solved parameters in ``history['window_params']``.
-      init_params: whole-graph initial parameters instead of the MST init (tests, warm starts).
-      lm_config: ``lm.LMConfig`` for every window (default ``LMConfig()``).
-    history: 'windows' (list of (start, opt_start, end)), 'solver' (per-window solver info).
-    """
-    from monst3r_jax.align.api import AlignResult, _global_mask_update, prepare_flow_and_masks
 
-    cfg = config or AlignConfig()
-    ws = cfg.window_size if window_size is None else int(window_size)
-    ratio = cfg.window_overlap_ratio if overlap_ratio is None else float(overlap_ratio)
-    solver = solver or ("adam" if parity else "lm")
-    if solver not in ("adam", "lm"):
-        raise ValueError(f"solver must be 'adam' or 'lm', got {solver!r}")
-    if parity and solver != "adam":
-        raise ValueError("window-wise parity mode reproduces the official Adam loop: use solver='adam'")
-    if not cfg.shared_focal:
-        raise NotImplementedError("window-wise alignment supports a shared focal only (AlignConfig.shared_focal)")
-    n, (h, w) = pairs.n_frames, pairs.hw
-    timings: dict[str, float] = {}
-    t = time.perf_counter()
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What every window of one pass shares."""
+    pairs: PairsData
+    cfg: AlignConfig
+    solver: object
+    parity: bool
+    ref: _State  # the values the windows' free frames start from (the MST init; the first pass for a re-solve)
+    pw0: np.ndarray  # (E, 8) the MST pair poses (parity mode)
+    sig_shift: float  # parity: the official constant normaliser from the global MST pair poses
+    im_conf: np.ndarray  # (N, H, W)
+    focal_frozen: bool
 
-    prev = None
-    n_prev = 0
-    if prev_output is not None:
-        from monst3r_jax.outputs import read_output_folder
 
-        rec = read_output_folder(prev_output)
-        n_prev = window_overlap(ws, ratio)
-        if n_prev < 1:
-            raise ValueError(f"prev_output needs an overlap of at least one frame (window {ws}, ratio {ratio})")
-        if len(rec.c2w) < n_prev:
-            raise ValueError(f"{prev_output}: {len(rec.c2w)} frames, the overlap needs at least {n_prev}")
-        if rec.depths.shape[1:] != (h, w):
-            raise ValueError(f"{prev_output}: depth maps are {rec.depths.shape[1:]}, the pairs are {(h, w)}")
-        if n_prev >= min(ws, n):
-            raise ValueError(f"prev_output: {n_prev} preset frames leave nothing to optimise ({n} frames, window {ws})")
-        if not np.array_equal(rec.images[-n_prev:], pairs.images[:n_prev]):
-            raise ValueError(f"{prev_output}: its last {n_prev} frames differ from the first {n_prev} frames of the "
-                             "pairs (continuation expects them prepended)")
-        k = rec.intrinsics[-n_prev:]
-        prev = dict(c2w=np.asarray(rec.c2w[-n_prev:], np.float64), depth=np.asarray(rec.depths[-n_prev:]),
-                    K=np.asarray(k, np.float64), f=float(np.mean((k[:, 0, 0] + k[:, 1, 1]) / 2)))
-    plan = window_plan(n, ws, ratio, n_prev)
+def _moved_free_frames(run: _Run, st: _State, s0: int, o: int, e: int, poses, logd):
+    """The free frames' reference values moved by the Sim(3) that maps the frozen frames' reference world
+    points onto their solved ones (conf-weighted Procrustes)."""
+    ref, fz = run.ref, slice(s0, o)
+    c_m, d_m, f_m = _decode(ref.poses[fz], ref.log_depth[fz], ref.focals)
+    c_s, d_s, f_s = _decode(st.poses[fz], st.log_depth[fz], st.focals)
+    src, dst = _world_points(c_m, d_m, f_m), _world_points(c_s, d_s, f_s)
+    sc, R, T = (np.asarray(a, np.float64) for a in rigid_points_registration(
+        jnp.asarray(src.reshape(-1, 3), jnp.float32), jnp.asarray(dst.reshape(-1, 3), jnp.float32),
+        jnp.asarray(run.im_conf[fz].reshape(-1))))
+    cf, df, _ = _decode(ref.poses[o:e], ref.log_depth[o:e], ref.focals)
+    cf = cf.copy()
+    cf[:, :3, :3] = R @ cf[:, :3, :3]
+    cf[:, :3, 3] = sc * cf[:, :3, 3] @ R.T + T
+    poses[o - s0:] = np.asarray(encode_rigid(cf))
+    logd[o - s0:] = np.log(sc * df).astype(np.float32)
+    return poses, logd
 
-    pairs, dynamic_masks, self_masks = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend,
-                                                             progress, timings)
-    t = time.perf_counter()
-    if dynamic_masks.shape != (n, h, w):
-        raise ValueError(f"dynamic_masks must be ({n}, {h}, {w}), got {dynamic_masks.shape}")
 
-    if init_params is None:
-        init = mst_init(pairs, cfg, parity=parity)
-        p0 = init.params
+def _window_start(run: _Run, st: _State, win: Window, sub: PairsData, eids):
+    """Initial parameters of one window and the config it is solved with (module docstring)."""
+    s0, o, e = win
+    has_frozen = o > s0
+    poses, logd = st.poses[s0:e].copy(), st.log_depth[s0:e].copy()
+    focals = st.focals.copy()
+    if run.parity:
+        pw = np.array(run.pw0)[eids]
+        pw[:, 7] += run.sig_shift
+        wcfg = run.cfg.replace(norm_pw_scale=False)
     else:
-        p0 = init_params
-    timings["init"] = time.perf_counter() - t
-    t = time.perf_counter()
-    mst = _State(np.array(p0.poses), np.array(p0.log_depth), np.array(p0.focals))
-    st = _State(mst.poses.copy(), mst.log_depth.copy(), mst.focals.copy())
-    if prev is not None:
-        pp = encode_params(prev["c2w"], prev["f"], prev["depth"], jnp.zeros((0, 8)))
-        st.poses[:n_prev], st.log_depth[:n_prev], st.focals[:] = (np.asarray(pp.poses), np.asarray(pp.log_depth),
-                                                                  np.asarray(pp.focals))
-    # parity: the official constant normaliser from the global MST pair poses
-    sig_shift = float(np.log(BASE_SCALE) - np.mean(np.asarray(p0.pw_poses[:, 7], np.float64)))
-    im_conf = image_confidence(pairs)
-    focal_frozen = prev is not None
-    hist: dict = {"windows": [tuple(wi) for wi in plan], "solver": []}
-    if keep_windows:
-        hist["window_params"] = []
+        if has_frozen:
+            poses, logd = _moved_free_frames(run, st, s0, o, e, poses, logd)
+        c2w_w, d_w, f_w = _decode(poses, logd, focals)
+        ps, pR, pT = _pair_fit(sub, _world_points(c2w_w, d_w, f_w))
+        if has_frozen:  # frozen frames fix the scale: both solvers run the exact, un-normalised objective
+            wcfg = run.cfg.replace(norm_pw_scale=False)
+        else:  # free gauge: bring the window to geometric mean 0.5 like the MST init does
+            kk = BASE_SCALE / float(np.exp(np.mean(np.log(ps))))
+            cw = c2w_w.copy()
+            cw[:, :3, 3] *= kk
+            poses, logd = np.asarray(encode_rigid(cw)), (logd + np.float32(np.log(kk))).astype(np.float32)
+            ps, pT = ps * kk, pT * kk
+            wcfg = run.cfg
+        pw = _encode_pw(pR, pT, ps)
+    params = AlignParams(pw_poses=jnp.asarray(pw, jnp.float32), log_depth=jnp.asarray(logd),
+                         poses=jnp.asarray(poses), focals=jnp.asarray(focals))
+    return params, wcfg
 
+
+def _solve_windows(run: _Run, plan, start: _State, masks, progress: bool, keep_windows: bool, timings: dict,
+                   tag: str = ""):
+    """One pass over the windows from ``start``. Returns (state, [Solution per window], [params] or None)."""
+    st = start.copy()
+    sols, kept = [], ([] if keep_windows else None)
     for k, win in enumerate(plan):
         s0, o, e = win
-        nw = e - s0
-        sub, eids = sub_pairs(pairs, s0, e)
-        frozen = np.arange(nw) < (o - s0)
-        has_frozen = bool(frozen.any())
-        poses, logd = st.poses[s0:e].copy(), st.log_depth[s0:e].copy()
-        focals = st.focals.copy()
-        if parity:
-            pw = np.array(p0.pw_poses)[eids]
-            pw[:, 7] += sig_shift
-            wcfg = cfg.replace(norm_pw_scale=False)
-        else:
-            if has_frozen:  # move the free frames' MST values onto the solved frozen frames (Sim(3))
-                fz = slice(s0, o)
-                c_m, d_m, f_m = _decode(mst.poses[fz], mst.log_depth[fz], mst.focals)
-                c_s, d_s, f_s = _decode(st.poses[fz], st.log_depth[fz], st.focals)
-                src, dst = _world_points(c_m, d_m, f_m), _world_points(c_s, d_s, f_s)
-                sc, R, T = (np.asarray(a, np.float64) for a in rigid_points_registration(
-                    jnp.asarray(src.reshape(-1, 3), jnp.float32), jnp.asarray(dst.reshape(-1, 3), jnp.float32),
-                    jnp.asarray(im_conf[fz].reshape(-1))))
-                cf, df, _ = _decode(mst.poses[o:e], mst.log_depth[o:e], mst.focals)
-                cf = cf.copy()
-                cf[:, :3, :3] = R @ cf[:, :3, :3]
-                cf[:, :3, 3] = sc * cf[:, :3, 3] @ R.T + T
-                poses[o - s0:] = np.asarray(encode_rigid(cf))
-                logd[o - s0:] = np.log(sc * df).astype(np.float32)
-            c2w_w, d_w, f_w = _decode(poses, logd, focals)
-            ps, pR, pT = _pair_fit(sub, _world_points(c2w_w, d_w, f_w))
-            if has_frozen:
-                # frozen frames fix the scale: both solvers run the exact, un-normalised objective (docstring)
-                wcfg = cfg.replace(norm_pw_scale=False)
-            else:  # free gauge: bring the window to geometric mean 0.5 like the MST init does
-                kk = BASE_SCALE / float(np.exp(np.mean(np.log(ps))))
-                cw = c2w_w.copy()
-                cw[:, :3, 3] *= kk
-                poses, logd = np.asarray(encode_rigid(cw)), (logd + np.float32(np.log(kk))).astype(np.float32)
-                ps, pT = ps * kk, pT * kk
-                wcfg = cfg
-            pw = _encode_pw(pR, pT, ps)
-        params = AlignParams(pw_poses=jnp.asarray(pw, jnp.float32), log_depth=jnp.asarray(logd),
-                             poses=jnp.asarray(poses), focals=jnp.asarray(focals))
-        data = make_align_data(sub, wcfg, dynamic_masks=dynamic_masks[s0:e])
-        freeze_f = focal_frozen or k > 0
-
-        def solve(p, d, wcfg=wcfg, frozen=frozen, has_frozen=has_frozen, freeze_f=freeze_f):
-            if solver == "adam":
-                from monst3r_jax.align.adam import adam_solve
-
-                fm = freeze_mask(p, poses=frozen, depths=frozen, focals=freeze_f)
-                q, _, hh = adam_solve(p, d, wcfg, frozen=fm)
-                return q, {kk_: np.asarray(v) for kk_, v in hh.items()}
-            from monst3r_jax.align.lm import LMConfig, solve_lm
-
-            return solve_lm(p, d, wcfg, lm_config or LMConfig(), max_iters=lm_iters,
-                            frozen_frames=frozen if has_frozen else None, freeze_focal=freeze_f)
-
-        params, info = solve(params, data)
-        jax.block_until_ready(params)
-        hist["solver"].append(info)
+        with stage(timings, f"{tag}window_{k}"):
+            sub, eids = sub_pairs(run.pairs, s0, e)
+            params, wcfg = _window_start(run, st, win, sub, eids)
+            data = make_align_data(sub, wcfg, dynamic_masks=masks[s0:e])
+            freeze_f = run.focal_frozen or k > 0
+            hold = Hold.frames(e - s0, frozen=np.arange(e - s0) < (o - s0), focal=freeze_f)
+            sol = run_solver(run.solver, params, Problem(data, wcfg), hold, progress)
+            params = sol.params
+        sols.append(sol)
         if keep_windows:
-            hist["window_params"].append(params)
+            kept.append(params)
         st.poses[o:e] = np.asarray(params.poses)[o - s0:]
         st.log_depth[o:e] = np.asarray(params.log_depth)[o - s0:]
         if not freeze_f:
             st.focals[:] = np.asarray(params.focals)
-        timings[f"window_{k}"] = time.perf_counter() - t - sum(v for k_, v in timings.items()
-                                                               if k_.startswith("window_"))
         if progress:
             print(f"window {k + 1}/{len(plan)}: frames [{s0}, {e}), optimised [{o}, {e}), {sub.n_edges} pairs, "
-                  f"{timings[f'window_{k}']:.1f}s", flush=True)
-    timings["solve"] = time.perf_counter() - t
-    t = time.perf_counter()
+                  f"{timings[f'{tag}window_{k}']:.1f}s", flush=True)
+    return st, sols, kept
 
+
+def _stitched(run: _Run, st: _State, preset: Preset | None, masks):
+    """Decoded whole-video solution (preset frames = the preset's values) and the whole-graph objective at it
+    (pair poses re-fitted, no normalisation: the scale is fixed). Returns (c2w, depths, K, losses, params)."""
+    pairs, cfg = run.pairs, run.cfg
+    n, (h, w) = pairs.n_frames, pairs.hw
     c2w, d, f = _decode(st.poses, st.log_depth, st.focals)
     d = d.astype(np.float32)
     K = np.broadcast_to(np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]]), (n, 3, 3)).copy()
-    if prev is not None:  # the preset frames are by definition the folder's values
-        c2w[:n_prev], d[:n_prev], K[:n_prev] = prev["c2w"], prev["depth"], prev["K"]
-    # whole-graph objective at the stitched solution: pair poses re-fitted, no normalisation (scale is fixed)
+    if preset is not None:  # the preset frames are by definition the preset's values
+        m = preset.n
+        c2w[:m], d[:m], K[:m] = preset.c2w, preset.depths, preset.intrinsics
     ps, pR, pT = _pair_fit(pairs, _world_points(c2w, d, f))
     full = AlignParams(pw_poses=jnp.asarray(_encode_pw(pR, pT, ps)), log_depth=jnp.asarray(st.log_depth),
                        poses=jnp.asarray(st.poses), focals=jnp.asarray(st.focals))
     ecfg = cfg.replace(norm_pw_scale=False)
-    data = make_align_data(pairs, ecfg, dynamic_masks=dynamic_masks)
+    data = make_align_data(pairs, ecfg, dynamic_masks=masks)
     total, terms = objective(full, data, ecfg, epoch=cfg.niter)
-    timings["evaluate"] = time.perf_counter() - t
+    return c2w, d, K, loss_report(total, terms), full
+
+
+def _check_preset(preset: Preset | None, pairs: PairsData, ws: int) -> int:
+    if preset is None:
+        return 0
+    n, hw, m = pairs.n_frames, pairs.hw, preset.n
+    if preset.depths.shape[1:] != hw:
+        raise ValueError(f"{preset.source}: depth maps are {preset.depths.shape[1:]}, the pairs are {hw}")
+    if m >= min(ws, n):
+        raise ValueError(f"{preset.source}: {m} preset frames leave nothing to optimise ({n} frames, window {ws})")
+    if not np.array_equal(preset.images, pairs.images[:m]):
+        raise ValueError(f"{preset.source}: its last {m} frames differ from the first {m} frames of the pairs "
+                         "(continuation expects them prepended)")
+    return m
+
+
+def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, window_size: int | None = None,
+                          overlap_ratio: float | None = None, solver=None, parity: bool = False,
+                          dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,
+                          progress: bool = True, clean: bool = True, update_masks: bool = True,
+                          resolve_masks: bool = True, preset: Preset | None = None, keep_windows: bool = False,
+                          init_params: AlignParams | None = None, lm_config=None) -> AlignResult:
+    """Window-wise alignment (module docstring) -> `AlignResult` over all frames.
+
+    Args:
+      window_size, overlap_ratio: default ``config.window_size`` / ``config.window_overlap_ratio``.
+      solver: as `api.global_align` (object, name or None); ``lm_config``: the `LMConfig` of a named LM.
+      preset: frames 0..K-1 of ``pairs`` given and held (`result.Preset`; the images must match).
+      keep_windows: store every window's solved parameters in ``history.window_params``.
+      init_params: whole-graph initial parameters instead of the MST init (tests, warm starts).
+    """
+    cfg = config or AlignConfig()
+    ws = cfg.window_size if window_size is None else int(window_size)
+    ratio = cfg.window_overlap_ratio if overlap_ratio is None else float(overlap_ratio)
+    if isinstance(solver, str) and lm_config is not None and solver == "lm":
+        from monst3r_jax.align.solvers import solver_from_name
+
+        solver = solver_from_name("lm", lm_iters, lm_config)
+    solver = resolve_solver(solver if solver is not None else cfg.solver, parity, lm_iters)
+    if parity and getattr(solver, "name", None) != "adam":
+        raise ValueError("window-wise parity mode reproduces the official Adam loop: use solver='adam'")
+    if not cfg.shared_focal:
+        raise NotImplementedError("window-wise alignment supports a shared focal only (AlignConfig.shared_focal)")
+    kcfg = cfg.replace(solver=None)
+    n, (h, w) = pairs.n_frames, pairs.hw
+    n_prev = _check_preset(preset, pairs, ws)
+    plan = window_plan(n, ws, ratio, n_prev)
+    timings: dict[str, float] = {}
+    pairs, dynamic_masks, self_masks = prepare_flow_and_masks(pairs, kcfg, parity, dynamic_masks, flow_backend,
+                                                             progress, timings)
+    if dynamic_masks.shape != (n, h, w):
+        raise ValueError(f"dynamic_masks must be ({n}, {h}, {w}), got {dynamic_masks.shape}")
+    with stage(timings, "init"):
+        p0 = mst_init(pairs, kcfg, parity=parity).params if init_params is None else init_params
+    mst = _State.of(p0)
+    start = mst.copy()
+    if preset is not None:
+        pp = encode_params(preset.c2w, preset.focal, preset.depths, jnp.zeros((0, 8)))
+        start.poses[:n_prev], start.log_depth[:n_prev], start.focals[:] = (np.asarray(pp.poses),
+                                                                           np.asarray(pp.log_depth),
+                                                                           np.asarray(pp.focals))
+    run = _Run(pairs=pairs, cfg=kcfg, solver=solver, parity=parity, ref=mst, pw0=np.asarray(p0.pw_poses),
+               sig_shift=float(np.log(BASE_SCALE) - np.mean(np.asarray(p0.pw_poses[:, 7], np.float64))),
+               im_conf=image_confidence(pairs), focal_frozen=preset is not None)
+    with stage(timings, "solve"):
+        st, sols, kept = _solve_windows(run, plan, start, dynamic_masks, progress, keep_windows, timings)
+    with stage(timings, "evaluate"):
+        c2w, d, K, losses, full = _stitched(run, st, preset, dynamic_masks)
     init_masks = dynamic_masks
     if self_masks and update_masks and not parity:
-        dynamic_masks = _global_mask_update(full, pairs, cfg, init_masks)
-        timings["mask_update"] = time.perf_counter() - t
-    from monst3r_jax.outputs import unproject_to_world
-
-    pts3d = unproject_to_world(d, K.astype(np.float32), c2w.astype(np.float32))
-    conf = im_conf
-    if clean:
-        from monst3r_jax.cleanup import clean_pointcloud
-
-        t = time.perf_counter()
-        conf = clean_pointcloud(im_conf, K, c2w, d, pts3d)
-        timings["clean"] = time.perf_counter() - t
+        with stage(timings, "mask_update"):
+            fc, fk, _, fd = decoded(full)
+            dynamic_masks = global_mask_update(fc, fk, fd, pairs, kcfg, init_masks)
+        if resolve_masks:
+            with stage(timings, "resolve"):
+                rerun = dataclasses.replace(run, ref=st)
+                st, more, kept = _solve_windows(rerun, plan, st, dynamic_masks, progress, keep_windows, timings,
+                                                tag="resolve_")
+                sols += more
+                c2w, d, K, losses, _ = _stitched(run, st, preset, dynamic_masks)
+    pts3d, conf, im_conf = finalise(c2w, K, d, pairs, clean, timings)
     init_c2w, _, _ = _decode(mst.poses, mst.log_depth, mst.focals)
-    return AlignResult(c2w=c2w, focals=K[:, 0, 0].copy(),
-                       intrinsics=K, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d, conf=conf,
-                       init_conf=im_conf.copy(), init_c2w=init_c2w,
-                       losses=loss_report(total, terms),
-                       timings=timings, history=hist, init_dynamic_masks=init_masks)
+    if sols and any(s.stop == Stop.NON_FINITE for s in sols) and progress:
+        print("window-wise alignment: a window's solver met non-finite values (see the warnings)", flush=True)
+    return AlignResult(c2w=c2w, focals=K[:, 0, 0].copy(), intrinsics=K, depths=d, dynamic_masks=dynamic_masks,
+                       pts3d=pts3d, conf=conf, init_conf=im_conf.copy(), init_c2w=init_c2w, losses=losses,
+                       timings=timings,
+                       history=AlignHistory(solutions=sols, windows=[tuple(wi) for wi in plan], window_params=kept),
+                       init_dynamic_masks=init_masks)

@@ -85,9 +85,9 @@ def run(args) -> int:
     from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
+    from monst3r_jax.align.solvers import resolve_solver
     from monst3r_jax.commands.common import Console, command_line, now, write_result
     from monst3r_jax.health import check_reconstruction
-    from monst3r_jax.outputs import Reconstruction
     from monst3r_jax.pipeline import output_masks
     from monst3r_jax.sam2.refiner import refiner_or_none
     from monst3r_jax.utils import peak_rss_mb
@@ -105,23 +105,20 @@ def run(args) -> int:
                       translation_weight=args.translation_weight,
                       temporal_smoothing_weight=args.temporal_smoothing_weight, chunk_size=args.chunk_size,
                       window_wise=args.window_wise or args.prev_output is not None, window_size=args.window_size,
-                      window_overlap_ratio=args.window_overlap)
+                      window_overlap_ratio=args.window_overlap,
+                      solver=resolve_solver(args.solver, args.parity, args.lm_iters))
+    preset = None
     if args.prev_output is not None:
-        from monst3r_jax.align.window import global_align_windowed
+        from monst3r_jax.align.result import Preset
+        from monst3r_jax.align.window import window_overlap
+        from monst3r_jax.outputs import read_output_folder
 
-        res = global_align_windowed(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
-                                    prev_output=args.prev_output, flow_backend=flow_backend)
-    else:
-        res = global_align(pairs, cfg, solver=args.solver, parity=args.parity, lm_iters=args.lm_iters,
-                           mask_refiner=refiner, flow_backend=flow_backend)
+        k = window_overlap(cfg.window_size, cfg.window_overlap_ratio)
+        preset = Preset.from_reconstruction(read_output_folder(args.prev_output), k, source=str(args.prev_output))
+    res = global_align(pairs, cfg, parity=args.parity, preset=preset, mask_refiner=refiner, flow_backend=flow_backend)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
-    rec = Reconstruction(images=images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
-                         conf=res.conf, init_conf=res.init_conf, dynamic_masks=output_masks(res, args.parity),
-                         pts3d=res.pts3d,
-                         meta={"pairs": n_edges, "flow": flow,
-                               **{f"time {k} (s)": f"{v:.2f}" for k, v in res.timings.items()},
-                               "final objective": f"{res.losses['total']:.6g}"})
+    rec = res.to_reconstruction(images, {"pairs": n_edges, "flow": flow}, dynamic_masks=output_masks(res, args.parity))
     rec.meta["peak RSS (MB)"] = f"{peak_rss_mb():.0f}"
     write_result(args, con, rec, {"frames": n_frames, "input": str(args.pairs), "command": command_line(),
                                   "date": now()}, check_reconstruction(rec), t0)

@@ -430,15 +430,13 @@ def align_pairs_to_folder(pairs_path, seq_out, solver: str = "lm", niter: int = 
     from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
-    from monst3r_jax.outputs import Reconstruction, write_output_folder
+    from monst3r_jax.outputs import write_output_folder
     from monst3r_jax.utils import peak_rss_mb
 
     t0 = time.perf_counter()
     pairs = load_pairs(pairs_path)
     res = global_align(pairs, AlignConfig(niter=niter), solver=solver, lm_iters=lm_iters, progress=progress)
-    rec = Reconstruction(images=pairs.images, c2w=res.c2w, intrinsics=res.intrinsics, depths=res.depths,
-                         conf=res.conf, init_conf=res.init_conf, dynamic_masks=res.dynamic_masks, pts3d=res.pts3d,
-                         meta={"pairs": pairs.n_edges, "solver": solver})
+    rec = res.to_reconstruction(pairs.images, {"pairs": pairs.n_edges, "solver": solver})
     write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
     info = {"solver": solver, "niter": niter, "lm_iters": lm_iters, "frames": pairs.n_frames, "edges": pairs.n_edges,
             "wall_s": time.perf_counter() - t0, "peak_rss_mb": peak_rss_mb(),

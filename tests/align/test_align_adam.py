@@ -8,8 +8,9 @@ from align_problem import fixture_problem, fixture_state
 
 from monst3r_jax.align.adam import adam_init, adam_solve, adam_update
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.objective import make_align_data
-from monst3r_jax.align.params import AlignParams, freeze_mask
+from monst3r_jax.align.params import AlignParams
 
 CFG = AlignConfig()
 
@@ -43,7 +44,7 @@ def test_adam_update_is_torch_adam():
 def test_frozen_entries_do_not_move():
     rng = np.random.default_rng(1)
     p = _rand_params(rng)
-    fr = freeze_mask(p, poses=[1], focals=True, depths=[0, 2])
+    fr = Hold.frames(p.poses.shape[0], poses=[1], focal=True, depths=[0, 2]).freeze_tree()
     new, _ = adam_update(p, _rand_params(rng), adam_init(p), 0.01, CFG, fr)
     np.testing.assert_array_equal(new.poses[1], p.poses[1])
     assert not np.any(np.asarray(new.poses[0]) == np.asarray(p.poses[0]))

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
+from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.params import (
     AlignParams,
     cam_to_world,
     encode_params,
     encode_rigid,
     focal_values,
-    freeze_mask,
     from_official,
     intrinsics,
     pair_transforms,
@@ -74,14 +74,31 @@ def test_encode_round_trip(fx):
         encode_params(c2w, [1.0, 2.0, 3.0], d, p.pw_poses)
 
 
-def test_freeze_mask():
-    p = AlignParams(jnp.zeros((6, 8)), jnp.zeros((4, 2, 3)), jnp.zeros((4, 7)), jnp.zeros((1,)))
-    m = freeze_mask(p, poses=[0, 2], focals=True, depths=np.array([True, False, False, True]))
+def test_hold_freeze_tree():
+    m = Hold.frames(4, poses=[0, 2], focal=True, depths=np.array([True, False, False, True])).freeze_tree()
     assert np.asarray(m.poses)[:, 0].tolist() == [True, False, True, False]
     assert np.asarray(m.log_depth)[:, 0, 0].tolist() == [True, False, False, True]
     assert bool(m.focals[0]) and not bool(m.pw_poses[0, 0])
-    with pytest.raises(ValueError, match=r"frame indices must be in 0..3"):
-        freeze_mask(p, poses=[5])
+    assert Hold.frames(4).freeze_tree() is None
+    with pytest.raises(ValueError, match=r"must be in 0..3"):
+        Hold.frames(4, poses=[5])
+
+
+def test_hold_gauge_rules():
+    """The gauge frame is held only while no pose is; sigma_0 unless the common pair scale is an unknown
+    (no normalisation and held depths or two held poses)."""
+    p = AlignParams(jnp.zeros((6, 8)), jnp.zeros((4, 2, 3)), jnp.zeros((4, 7)).at[:, 4].set([3, 1, 0.5, 2]),
+                    jnp.zeros((1,)))
+    g = Hold.frames(4).with_gauge(p, norm_pw_scale=True)
+    assert g.gauge_frame == 2 and g.pair_scale and g.pose_fixed.tolist() == [False, False, True, False]
+    assert Hold.frames(4).with_gauge(p, False).pair_scale  # free global scale: held
+    w = Hold.frames(4, frozen=[0], focal=True).with_gauge(p, False)  # window-wise: frozen frames, no normalisation
+    assert w.gauge_frame is None and not w.pair_scale
+    cam = w.camera_fixed(6)
+    assert cam[:6].all() and not cam[6:24].any() and cam[24] and not cam[25:].any()
+    assert Hold.frames(4, frozen=[0]).with_gauge(p, True).pair_scale
+    assert not Hold.frames(4, poses=[0, 1]).with_gauge(p, False).pair_scale  # known poses fix the scale
+    assert Hold.frames(4, poses=[0]).with_gauge(p, False).pair_scale
 
 
 def test_set_frames(fx):

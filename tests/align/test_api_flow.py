@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from lm_synth import problem
 
-from monst3r_jax.align.api import prepare_flow_and_masks
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.stages import prepare_flow_and_masks
 from monst3r_jax.flow import DISFlow
 
 pytestmark = pytest.mark.slow  # compiles the PairViewer program (~15 s)

@@ -14,8 +14,10 @@ from jax import enable_x64
 from lm_synth import perturb, problem
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm_blocks import FlowLin, build_tables, decode, occurrence_groups
-from monst3r_jax.align.lm_schur import lm_direction
+from monst3r_jax.align.hold import Hold
+from monst3r_jax.align.lm_blocks import build_tables, decode, occurrence_groups
+from monst3r_jax.align.lm_flow import FlowLin
+from monst3r_jax.align.lm_schur import StepOptions, lm_direction
 from monst3r_jax.align.objective import make_align_data, objective
 
 CFG = AlignConfig(chunk_size=4, temporal_smoothing_weight=0.05, flow_loss_weight=0.02, flow_loss_thre=0.0)
@@ -69,14 +71,16 @@ def test_grouped_step_equals_one_scan_step():
         tab = build_tables(data.ei, data.ej, data.valid)
         groups = occurrence_groups(tab, max_groups=3, min_gain=0.0)
         assert [d for d, _, _ in groups] == [4, 6, 8]
-        step = jax.jit(lm_direction, static_argnums=(6, 7, 10, 11, 14, 15))
+        step = jax.jit(lm_direction, static_argnames=("opts",))
         # row bands (3 per frame: the bands of the groups are put back in frame order) and a frozen frame
         for tile, depth_fixed in ((2 * w, np.arange(n) == 1),):
-            args = (params, decode(params), data, tab, fl, 1e-2, CFG.temporal_smoothing_weight,
-                    CFG.translation_weight, 1e-6, jnp.asarray(np.arange(n) == 0), 1.0, tile,
-                    jnp.asarray(depth_fixed), jnp.asarray(False), True)
-            ref = step(*args, None)
-            got = step(*args, groups)
+            held = Hold(poses=tuple((np.arange(n) == 0).tolist()), depths=tuple(depth_fixed.tolist()),
+                        pair_scale=True).arrays(params.pw_poses.shape[0])
+            args = (params, decode(params), data, tab, fl, 1e-2, 1e-6, held)
+            opts = StepOptions(w_t=CFG.temporal_smoothing_weight, tw=CFG.translation_weight, max_dl=1.0,
+                               tile_pixels=tile)
+            ref = step(*args, opts=opts)
+            got = step(*args, opts=dataclasses.replace(opts, groups=groups))
             scale = float(jnp.max(jnp.abs(ref[0])))
             np.testing.assert_allclose(np.asarray(got[0]), np.asarray(ref[0]), rtol=0, atol=1e-10 * scale)  # dc
             np.testing.assert_allclose(np.asarray(got[1]), np.asarray(ref[1]), rtol=0, atol=1e-10)  # dl

@@ -21,8 +21,10 @@ from jax import enable_x64
 from lm_synth import perturb, problem
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm_blocks import FlowLin, build_tables, decode, n_cams, retract
-from monst3r_jax.align.lm_schur import lm_direction
+from monst3r_jax.align.hold import Hold
+from monst3r_jax.align.lm_blocks import build_tables, decode, n_cams, retract
+from monst3r_jax.align.lm_flow import FlowLin
+from monst3r_jax.align.lm_schur import StepOptions, lm_direction
 from monst3r_jax.align.objective import make_align_data, objective
 from monst3r_jax.align.params import cam_to_world, intrinsics, pair_transforms, principal_point
 from monst3r_jax.geometry.camera import depth_to_points, transform_points
@@ -105,7 +107,16 @@ def test_schur_step_equals_dense_gauss_newton():
                                                     CFG, epoch=CFG.flow_start_iter)[0]))(z0)
         np.testing.assert_allclose(g, A * np.asarray(gobj), rtol=1e-7, atol=1e-9 * np.abs(g).max())
 
-        step = jax.jit(lm_direction, static_argnums=(6, 7, 10, 11, 14, 15, 16))
+        step = jax.jit(lm_direction, static_argnames=("opts",))
+
+        def held(pose_fixed, depth_fixed, focal_fixed):
+            h = Hold(poses=tuple(pose_fixed.tolist()), depths=tuple(depth_fixed.tolist()), focal=focal_fixed,
+                     pair_scale=True)
+            return h.arrays(params.pw_poses.shape[0])
+
+        def opts(tile=None, stride=1):
+            return StepOptions(w_t=CFG.temporal_smoothing_weight, tw=CFG.translation_weight, tile_pixels=tile,
+                               stride=stride)
         diag = np.diag(H).copy()
         diag[npix:] += 1e-6 * np.mean(np.abs(diag[npix:]))
         p_frame = npix // n
@@ -121,9 +132,8 @@ def test_schur_step_equals_dense_gauss_newton():
             free[npix + 6 * n] &= not focal_fixed
             free[npix + 6 * n + 1 + 6] = False  # sigma_0
             free[:npix] &= np.diag(H)[:npix] > 0
-            dc, dl, pred, value = step(params, decode(params), data, tab, fl, lam, CFG.temporal_smoothing_weight,
-                                       CFG.translation_weight, EPS, jnp.asarray(pose_fixed), None, tile,
-                                       jnp.asarray(depth_fixed), jnp.asarray(focal_fixed))
+            dc, dl, pred, value = step(params, decode(params), data, tab, fl, lam, EPS,
+                                       held(pose_fixed, depth_fixed, focal_fixed), opts=opts(tile))
             # same objective: the IRLS model value at the iterate is A x H5's objective
             np.testing.assert_allclose(float(value), A * float(tot), rtol=1e-9)
             Hf = H[np.ix_(free, free)] + lam * np.diag(diag[free])
@@ -153,9 +163,8 @@ def test_schur_step_equals_dense_gauss_newton():
         free[npix + 6 * fixed: npix + 6 * fixed + 6] = False
         free[npix + 6 * n + 1 + 6] = False
         free[:npix] &= np.diag(H)[:npix] > 0
-        dc, dl, pred, _ = step(params, decode(params), data, tab, fl, lam, CFG.temporal_smoothing_weight,
-                               CFG.translation_weight, EPS, jnp.asarray(pose_fixed), None, None, None, None, True,
-                               None, 2)
+        dc, dl, pred, _ = step(params, decode(params), data, tab, fl, lam, EPS,
+                               held(pose_fixed, np.zeros(n, bool), False), opts=opts(stride=2))
         d_idx = np.flatnonzero(free[:npix])
         c_idx = npix + np.flatnonzero(free[npix:])
         s_idx = d_idx[on.ravel()[d_idx % p_frame]]  # the Hessian pixels

@@ -10,8 +10,9 @@ import pytest
 from lm_synth import perturb, problem
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm import LMConfig
+from monst3r_jax.align.lm import LMConfig, LMSolver
 from monst3r_jax.align.params import cam_to_world
+from monst3r_jax.align.result import Preset
 from monst3r_jax.align.window import Window, global_align_windowed, sub_pairs, window_plan
 from monst3r_jax.outputs import Reconstruction, read_output_folder, write_output_folder
 
@@ -82,12 +83,12 @@ def test_windowed_lm_reaches_the_exact_solution_with_frozen_overlap(synth):
     p0 = perturb(exact, seed=1, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
     res = global_align_windowed(pairs, CFG, 4, 0.5, solver="lm", init_params=p0, lm_config=LM, clean=False,
                                 keep_windows=True, progress=False)
-    assert res.history["windows"] == [(0, 0, 4), (2, 4, 6)]
+    assert res.history.windows == [(0, 0, 4), (2, 4, 6)]
     dep, rot, tr = _gauge_errors(res.c2w, res.depths, gt)
     # float32 floor of the solver ~1e-6 (test_lm_converge); measured 3e-7 / 5e-6 deg / 5e-7
     assert dep < 1e-4 and rot < 1e-3 and tr < 1e-4, (dep, rot, tr)
     np.testing.assert_allclose(res.focals, gt["f"], rtol=1e-5)
-    w0, w1 = res.history["window_params"]
+    w0, w1 = res.history.window_params
     np.testing.assert_array_equal(np.asarray(w1.poses[:2]), np.asarray(w0.poses[2:4]))
     np.testing.assert_array_equal(np.asarray(w1.log_depth[:2]), np.asarray(w0.log_depth[2:4]))
     np.testing.assert_array_equal(np.asarray(w1.focals), np.asarray(w0.focals))
@@ -104,12 +105,12 @@ def test_adam_parity_windows_freeze_the_overlap(synth):
     p0 = perturb(exact, seed=1, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
     res = global_align_windowed(pairs, cfg, 4, 0.5, solver="adam", parity=True, init_params=p0, clean=False,
                                 keep_windows=True, progress=False)
-    w0, w1 = res.history["window_params"]
+    w0, w1 = res.history.window_params
     np.testing.assert_array_equal(np.asarray(w1.poses[:2]), np.asarray(w0.poses[2:4]))
     np.testing.assert_array_equal(np.asarray(w1.log_depth[:2]), np.asarray(w0.log_depth[2:4]))
     np.testing.assert_array_equal(np.asarray(w1.focals), np.asarray(w0.focals))
-    for h in res.history["solver"]:
-        assert h["total"][-1] < 0.5 * h["total"][0], h["total"]
+    for sol in res.history.solutions:
+        assert sol.history.total[-1] < 0.5 * sol.history.total[0], sol.history.total
     with pytest.raises(ValueError, match="solver='adam'"):
         global_align_windowed(pairs, cfg, 4, 0.5, solver="lm", parity=True, init_params=p0, progress=False)
 
@@ -124,10 +125,11 @@ def test_continuation_from_an_output_folder_keeps_the_preset_frames(synth, tmp_p
                          conf=first.conf, init_conf=first.init_conf, dynamic_masks=first.dynamic_masks)
     out = write_output_folder(tmp_path / "prev", rec, glb=False, colmap=False, report=False)
     saved = read_output_folder(out)
+    preset = Preset.from_reconstruction(saved, 2, source=str(out))
     p0 = perturb(_slice(exact, 2, 6), seed=3, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
     cont = global_align_windowed(_frames(pairs, 2, 6), CFG, 4, 0.5, solver="lm", init_params=p0, lm_config=LM,
-                                 clean=False, progress=False, prev_output=out)
-    assert cont.history["windows"] == [(0, 2, 4)]
+                                 clean=False, progress=False, preset=preset)
+    assert cont.history.windows == [(0, 2, 4)]
     np.testing.assert_array_equal(cont.c2w[:2], saved.c2w[2:])
     np.testing.assert_array_equal(cont.depths[:2], saved.depths[2:])
     np.testing.assert_array_equal(cont.intrinsics[:2], saved.intrinsics[2:])
@@ -139,7 +141,7 @@ def test_continuation_from_an_output_folder_keeps_the_preset_frames(synth, tmp_p
     wrong = _frames(pairs, 2, 6)
     wrong.images[:] = 7
     with pytest.raises(ValueError, match="differ from the first 2 frames"):
-        global_align_windowed(wrong, CFG, 4, 0.5, solver="lm", init_params=p0, prev_output=out, progress=False)
+        global_align_windowed(wrong, CFG, 4, 0.5, solver="lm", init_params=p0, preset=preset, progress=False)
 
 
 def test_global_align_dispatches_and_cli_flags(monkeypatch, synth):
@@ -151,7 +153,8 @@ def test_global_align_dispatches_and_cli_flags(monkeypatch, synth):
     seen = {}
     monkeypatch.setattr(window, "global_align_windowed", lambda pairs, cfg, **kw: seen.update(cfg=cfg, **kw) or "ok")
     cfg = AlignConfig(window_wise=True, window_size=4, window_overlap_ratio=0.5)
-    assert api.global_align(synth[0], cfg, solver="lm") == "ok" and seen["cfg"] is cfg and seen["solver"] == "lm"
+    assert api.global_align(synth[0], cfg, solver="lm") == "ok" and seen["cfg"] is cfg
+    assert isinstance(seen["solver"], LMSolver)
     parser = argparse.ArgumentParser()
     cmd.add_parser(parser.add_subparsers())
     args = parser.parse_args(["align", "--pairs", "p.npz", "--output", "o", "--window-wise", "--window-size", "8",
