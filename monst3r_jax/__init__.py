@@ -5,7 +5,7 @@ The public API, kept small on purpose (submodules hold the rest):
 * network: ``ModelConfig``, ``model_config``, ``AsymmetricCroCo3DStereo``, ``load_model``, ``save_model``,
   ``pairwise_inference``
 * video graph and alignment: ``make_pairs``, ``PairsData``, ``load_pairs``, ``save_pairs``, ``AlignConfig``,
-  ``global_align``
+  ``global_align``, ``AlignResult``, ``LMConfig``
 * end to end: ``PipelineConfig``, ``reconstruct``, ``Reconstruction``, ``write_output_folder``, ``load_frames``
 
 Names are imported lazily so that ``import monst3r_jax`` (and the CLI's ``--help``) stays fast.
@@ -30,9 +30,11 @@ _EXPORTS = {
     "save_pairs": "monst3r_jax.align.pairs_io",
     "AlignConfig": "monst3r_jax.align.config",
     "global_align": "monst3r_jax.align.api",
+    "AlignResult": "monst3r_jax.align.result",
+    "LMConfig": "monst3r_jax.align.lm",
     "PipelineConfig": "monst3r_jax.pipeline",
     "reconstruct": "monst3r_jax.pipeline",
-    "Reconstruction": "monst3r_jax.outputs",
+    "Reconstruction": "monst3r_jax.reconstruction",
     "write_output_folder": "monst3r_jax.outputs",
     "load_frames": "monst3r_jax.images",
 }

@@ -32,3 +32,18 @@ def test_cli_lists_commands():
     help_text = build_parser().format_help()
     for cmd in ("reconstruct", "align", "demo", "convert", "eval", "view"):
         assert cmd in help_text
+
+
+def test_align_surface_is_lazy():
+    """``from monst3r_jax.align import AlignConfig`` loads neither JAX nor a solver (fresh interpreter), and
+    every name the package exports resolves."""
+    code = ("import sys; from monst3r_jax.align import AlignConfig; AlignConfig(niter=3); "
+            "bad = [m for m in ('jax', 'monst3r_jax.align.lm', 'monst3r_jax.align.adam', 'monst3r_jax.align.api') "
+            "if m in sys.modules]; print(bad); assert not bad, bad")
+    subprocess.run([__import__("sys").executable, "-c", code], cwd=REPO, check=True, capture_output=True)
+    import monst3r_jax.align as align
+
+    for name in align.__all__:
+        assert getattr(align, name) is not None
+    assert {"global_align", "AlignResult", "LMConfig", "LMSolver", "AdamSolver"} <= set(align.__all__)
+    assert {"AlignResult", "LMConfig"} <= set(monst3r_jax.__all__)
