@@ -195,7 +195,7 @@ def _lm_loop(params, data, cfg: AlignConfig, lm: LMConfig, hold: Hold, with_flow
         cur, off, _, _, terms = evaluate(params, gated)
     init = cur
     hist = {k: [] for k in LMHistory._fields[:-2]}
-    if not np.isfinite(cur):
+    if not (np.isfinite(cur) and bool(_all_finite(params))):
         return params, off, terms, hist, init, Stop.NON_FINITE
     lam, nu, rejects, stop, bad = lm.lam0, 2.0, 0, Stop.MAX_ITERS, 0
     t0 = time.perf_counter()

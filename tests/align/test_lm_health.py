@@ -57,5 +57,4 @@ def test_healthy_solve_converges_and_a_non_finite_start_stops(small):
     assert sol.objective < sol.history.init_objective and not sol.history.non_finite.any()
     bad = p0._replace(log_depth=p0.log_depth.at[0].set(jnp.nan))  # a non-finite start: nothing to recover
     sol = LMSolver(LMConfig(max_iters=8)).solve(bad, Problem(data, CFG))
-    assert sol.stop == Stop.NON_FINITE and not np.isfinite(sol.history.init_objective)
-    assert len(sol.history.objective) == 0
+    assert sol.stop == Stop.NON_FINITE and len(sol.history.objective) == 0
