@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 
+from monst3r_jax.geometry.unproject import unproject_np
+
 
 @dataclasses.dataclass
 class Reconstruction:
@@ -20,8 +22,6 @@ class Reconstruction:
     meta: dict = dataclasses.field(default_factory=dict)
 
     def world_points(self) -> np.ndarray:
-        from monst3r_jax.geometry.unproject import unproject_np
-
         if self.pts3d is not None:
             return self.pts3d
         return unproject_np(self.depths, self.intrinsics, self.c2w)

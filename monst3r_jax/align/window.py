@@ -57,7 +57,7 @@ from monst3r_jax.align.params import (
 )
 from monst3r_jax.align.result import AlignHistory, AlignResult, Preset
 from monst3r_jax.align.solution import Problem, Stop
-from monst3r_jax.align.solvers import resolve_solver
+from monst3r_jax.align.solvers import resolve_solver, solver_from_name
 from monst3r_jax.align.stages import finalise, global_mask_update, prepare_flow_and_masks, run_solver, stage
 from monst3r_jax.geometry.procrustes import rigid_points_registration
 from monst3r_jax.geometry.rotation import rotmat_to_quat_xyzw, signed_log1p
@@ -323,8 +323,6 @@ def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, w
     ws = cfg.window_size if window_size is None else int(window_size)
     ratio = cfg.window_overlap_ratio if overlap_ratio is None else float(overlap_ratio)
     if isinstance(solver, str) and lm_config is not None and solver == "lm":
-        from monst3r_jax.align.solvers import solver_from_name
-
         solver = solver_from_name("lm", lm_iters, lm_config)
     solver = resolve_solver(solver if solver is not None else cfg.solver, parity, lm_iters)
     if parity and getattr(solver, "name", None) != "adam":
