@@ -84,30 +84,28 @@ def run_align(name, pairs_path, gt, state_dir) -> dict:
     from monst3r_jax.align import masks as masks_mod
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
-    from monst3r_jax.align.params import decoded
 
     pairs = load_pairs(pairs_path)
     seen: dict = {}
-    orig_update, orig_geo = api._global_mask_update, masks_mod.pair_geometries
+    orig_update, orig_geo = api.global_mask_update, masks_mod.pair_geometries
 
-    def update(params, pairs_, cfg, init_masks):
-        c2w, k, _, d = decoded(params)
+    def update(c2w, k, d, pairs_, cfg, init_masks):
         seen.update(c2w=np.asarray(c2w), K=np.asarray(k), depths=np.asarray(d), init_masks=np.asarray(init_masks))
-        return orig_update(params, pairs_, cfg, init_masks)
+        return orig_update(c2w, k, d, pairs_, cfg, init_masks)
 
     def geo(*a, **kw):
         g = orig_geo(*a, **kw)
         seen["geometry"] = g
         return g
 
-    api._global_mask_update = update
+    api.global_mask_update = update  # the name api's driver calls
     masks_mod.pair_geometries = geo
     try:
         t = time.perf_counter()
         res = api.global_align(pairs, AlignConfig(), solver="lm", progress=False, clean=False)
         wall = time.perf_counter() - t
     finally:
-        api._global_mask_update, masks_mod.pair_geometries = orig_update, orig_geo
+        api.global_mask_update, masks_mod.pair_geometries = orig_update, orig_geo
     row = dict(masks=prf(res.dynamic_masks, gt["dynamic_mask"]), self_masks=prf(res.init_dynamic_masks,
                gt["dynamic_mask"]), wall_s=round(wall, 1), stages={k: round(v, 1) for k, v in res.timings.items()},
                **geometry_metrics(res.c2w, res.depths, gt))
