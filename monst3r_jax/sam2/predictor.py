@@ -30,7 +30,7 @@ from monst3r_jax.sam2.image_encoder import IMAGENET_MEAN, IMAGENET_STD
 from monst3r_jax.sam2.resize import resize_bicubic, resize_bilinear
 
 __all__ = ["CondBank", "FramePlan", "Ring", "bank_sizes", "frame_features", "frame_plan", "new_ring",
-           "preprocess_frame", "prompt_frame", "stack_cond", "track_step", "two_pass_outputs"]
+           "preprocess_frame", "prompt_frame", "run_passes", "stack_cond", "track_step", "two_pass_outputs"]
 
 
 class CondBank(NamedTuple):
@@ -199,43 +199,62 @@ def _check(images, masks):
         raise ValueError("refine_dynamic_masks: images contain non-finite values")
     if images.shape[0] < 2:
         raise ValueError(f"refine_dynamic_masks: needs at least 2 frames, got {images.shape[0]}")
-    return images.astype(np.float32), masks
+    return images.astype(np.float32, copy=False), masks
 
 
-def two_pass_outputs(model, variables, images, masks, keep_all: bool = True) -> list[dict]:
+def run_passes(model, variables, images, masks, emit, feature_store: str = "auto", feature_dir=None) -> None:
     """MonST3R's two passes: pass 0 prompted on the odd frames, pass 1 on the even frames, each propagated
-    forward from frame 0 (so frame 0 of pass 0 is tracked against the later prompted frames). Each frame's
-    features are computed once, serve its prompt in one pass and its tracking in the other, and are dropped
-    once it is tracked. images (N, H, W, 3) float32 in [0, 1], masks (N, H, W) bool. Returns one dict per pass
-    with "prompted" (N,) bool and per-frame "video" (N, H, W) logits; with keep_all also "low"
-    (N, S/4, S/4), "ptr" (N, C) and "score" (N, 1) (prompted frames: their conditioning outputs). Without
-    keep_all only the frames a pass tracks are filled (the rest of "video" is 0)."""
+    forward from frame 0 (so frame 0 of pass 0 is tracked against the later prompted frames). Each frame is
+    encoded once: a sweep in frame order encodes it and builds its conditioning memory for the pass it
+    prompts; then, every pass's bank complete, a second sweep tracks it in the other pass, its features
+    taken back from a `FeatureStore` (policy `feature_store`, temporary files under `feature_dir`).
+    images (N, H, W, 3) float32 in [0, 1], masks (N, H, W) bool. Calls ``emit(p, t, out, tracked)`` with
+    the dict of `prompt_frame` (tracked False) or `track_step` (tracked True) of frame t in pass p."""
+    from monst3r_jax.sam2.feature_store import FeatureStore
+
     images, masks = _check(images, masks)
     variables = jax.tree.map(jnp.asarray, variables)  # on the device once, not per call
     n, hgt, wid = masks.shape
     prompted = [np.arange(n) % 2 == 1, np.arange(n) % 2 == 0]
     sizes = bank_sizes(model.cfg, n, prompted)
+    conds, cframes, mem_pos = ([], []), ([], []), None
+    with FeatureStore(n, feature_store, feature_dir) as store:
+        for t in range(n):
+            feats = frame_features(model, variables, images[t])
+            p = 0 if t % 2 else 1  # the pass this frame prompts
+            o = prompt_frame(model, variables, feats, masks[t])
+            store.put(t, feats)
+            del feats
+            mem_pos = o["mem_pos"]
+            conds[p].append({"mem": o["mem"], "ptr": o["ptr"]})
+            cframes[p].append(t)
+            emit(p, t, o, False)
+        banks = [stack_cond(conds[p], cframes[p], sizes[0]) for p in (0, 1)]
+        del conds
+        rings = [new_ring(model.cfg, sizes[2], sizes[3], mem_pos.shape[0]) for _ in (0, 1)]
+        for t in range(n):
+            p = t % 2  # pass 0 tracks the even frames
+            plan = frame_plan(t, prompted[p], cframes[p], sizes)
+            rings[p], o = track_step(model, (hgt, wid), variables, store.get(t), mem_pos, banks[p], rings[p], plan)
+            emit(p, t, o, True)
+
+
+def two_pass_outputs(model, variables, images, masks, keep_all: bool = True, feature_store: str = "auto",
+                     feature_dir=None) -> list[dict]:
+    """`run_passes` collected: one dict per pass with "prompted" (N,) bool and per-frame "video" (N, H, W)
+    logits; with keep_all also "low" (N, S/4, S/4), "ptr" (N, C) and "score" (N, 1) (prompted frames: their
+    conditioning outputs). Without keep_all only the frames a pass tracks are filled (the rest of "video" is
+    0)."""
+    n = np.asarray(masks).shape[0]
     keys = ("video", "low", "ptr", "score") if keep_all else ("video",)
-    out = [{"prompted": p, **{k: [None] * n for k in keys}} for p in prompted]
-    feats, conds, cframes, mem_pos = [None] * n, ([], []), ([], []), None
-    for t in range(n):
-        feats[t] = frame_features(model, variables, images[t])
-        p = 0 if t % 2 else 1  # the pass this frame prompts
-        o = prompt_frame(model, variables, feats[t], masks[t])
-        mem_pos = o["mem_pos"]
-        conds[p].append({"mem": o["mem"], "ptr": o["ptr"]})
-        cframes[p].append(t)
-        for k in keys:
-            out[p][k][t] = np.asarray(o[k]) if keep_all else None
-    banks = [stack_cond(conds[p], cframes[p], sizes[0]) for p in (0, 1)]
-    rings = [new_ring(model.cfg, sizes[2], sizes[3], mem_pos.shape[0]) for _ in (0, 1)]
-    for t in range(n):
-        p = t % 2  # pass 0 tracks the even frames
-        plan = frame_plan(t, prompted[p], cframes[p], sizes)
-        rings[p], o = track_step(model, (hgt, wid), variables, feats[t], mem_pos, banks[p], rings[p], plan)
-        feats[t] = None
-        for k in keys:
-            out[p][k][t] = np.asarray(o[k])
+    out = [{"prompted": np.arange(n) % 2 == (1 - p), **{k: [None] * n for k in keys}} for p in (0, 1)]
+
+    def emit(p, t, o, tracked):
+        if tracked or keep_all:
+            for k in keys:
+                out[p][k][t] = np.asarray(o[k])
+
+    run_passes(model, variables, images, masks, emit, feature_store, feature_dir)
     for p in (0, 1):
         for k in keys:
             ref = next(v for v in out[p][k] if v is not None)

@@ -16,10 +16,11 @@ __all__ = ["SAM2MaskRefiner", "refiner_or_none"]
 
 
 class SAM2MaskRefiner:
-    """Holds a SAM2 model and its variables; ``__call__(images, masks) -> (refined, sam2_only)``."""
+    """Holds a SAM2 model and its variables; ``__call__(images, masks) -> (refined, sam2_only)``.
+    feature_store: where the frames' features wait between the two sweeps ("auto" | "memory" | "disk")."""
 
-    def __init__(self, model: Any, variables: Any, source: str = "") -> None:
-        self.model, self.variables, self.source = model, variables, source
+    def __init__(self, model: Any, variables: Any, source: str = "", feature_store: str = "auto") -> None:
+        self.model, self.variables, self.source, self.feature_store = model, variables, source, feature_store
 
     @classmethod
     def from_weights(cls, weights: str | os.PathLike, config: str | os.PathLike = "sam2.1_hiera_l") -> SAM2MaskRefiner:
@@ -38,7 +39,7 @@ class SAM2MaskRefiner:
                              f"{images.shape} and {masks.shape}")
         # the frames as the official alignment sees them: DUSt3R's rgb() of the network input, in [0, 1]
         frames = images.astype(np.float32) / 255.0 if images.dtype == np.uint8 else images.astype(np.float32)
-        out = refine_dynamic_masks(self.model, self.variables, frames, masks)
+        out = refine_dynamic_masks(self.model, self.variables, frames, masks, feature_store=self.feature_store)
         return np.asarray(out["refined_masks"], bool), np.asarray(out["sam2_masks"], bool)
 
 

@@ -84,6 +84,45 @@ def test_refine_dynamic_masks(tiny, passes):
     assert track_step._cache_size() == 1 and prompt_frame._cache_size() == 1  # one compile serves both passes
 
 
+def test_disk_feature_store_is_bit_identical(tiny, passes, tmp_path):
+    """Features spilled to disk and read back give exactly the in-memory results (same bits, same compiled
+    steps), while the pass runs the file exists, and afterwards its directory is gone."""
+    from monst3r_jax.sam2.predictor import two_pass_outputs
+    from monst3r_jax.sam2.refine import refine_dynamic_masks
+
+    model, variables, io = tiny
+    disk = two_pass_outputs(model, variables, io["imgs_hwc"], io["prompt_masks"], feature_store="disk",
+                            feature_dir=tmp_path)
+    for p in (0, 1):
+        for k in ("video", "low", "ptr", "score"):
+            np.testing.assert_array_equal(disk[p][k], passes[p][k])
+    assert list(tmp_path.iterdir()) == []
+    r = refine_dynamic_masks(model, variables, io["imgs_hwc"], io["prompt_masks"], feature_store="disk",
+                             feature_dir=tmp_path)
+    kept = np.where((np.arange(6) % 2 == 0)[:, None, None], passes[0]["video"], passes[1]["video"])
+    np.testing.assert_array_equal(r["logits"], kept)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_disk_feature_store_cleans_up_on_error(tiny, tmp_path):
+    from monst3r_jax.sam2.predictor import run_passes
+
+    model, variables, io = tiny
+    seen = []
+
+    def emit(p, t, o, tracked):
+        if tracked:
+            seen.extend(f.stat().st_size for f in tmp_path.glob("sam2-features-*/features.bin"))
+            raise RuntimeError("stop at the first tracked frame")
+
+    with pytest.raises(RuntimeError, match="stop at"):
+        run_passes(model, variables, io["imgs_hwc"], io["prompt_masks"], emit, "disk", tmp_path)
+    c = model.cfg.hidden_dim
+    h = model.cfg.image_size // 16
+    assert seen == [6 * 4 * (h * h * c + 16 * h * h * c // 8 + 4 * h * h * c // 4)]  # 6 frames: pix, s0, s1
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_frame_plan_odd_even():
     from monst3r_jax.sam2.config import sam2_config
     from monst3r_jax.sam2.predictor import bank_sizes, frame_plan
