@@ -7,6 +7,9 @@
   synthetic ``--frames``-frame clip at ``--hw`` (the working resolution, 288x512 for 16:9 at 512) with a
   moving-square prompt; prints total seconds (first call, compiles included), seconds per frame and peak RSS.
 * ``load --pt FILE``: ``load_sam2`` of a released-layout checkpoint: seconds and peak RSS.
+* ``rss``: peak RSS against clip length for each ``--stores`` policy of the feature store (each run in its own
+  process), ``--clips`` frames (default 8,16,32) of the tiny config at ``--image-size`` 1024 (2 MB of features
+  a frame, hiera-l 16 MB) so it is cheap; prints the least-squares slope in MB per frame.
 * ``all``: each case above (but load) in its own process (so each peak RSS is its own): the encoder, then the refinement
   of ``--clips`` (default 24 and 65 frames, the demo's lengths).
 
@@ -16,6 +19,7 @@ nothing about the work done, every step runs the same program).
 Usage: python benchmarks/sam2.py encoder [--frames 3] [--size 1024]
        python benchmarks/sam2.py refine --frames 24 [--hw 288x512]
        python benchmarks/sam2.py load --pt sam2.1_hiera_large.pt
+       python benchmarks/sam2.py rss [--clips 8,16,32] [--stores memory,disk] [--config tiny --image-size 1024]
        python benchmarks/sam2.py all [--clips 24,65]
 """
 
@@ -87,7 +91,7 @@ def _clip(n: int, h: int, w: int):
     return images, masks
 
 
-def refine(frames: int, hw: tuple[int, int], config: str) -> None:
+def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", image_size: int | None = None) -> None:
     import jax
 
     from monst3r_jax.sam2 import refine_dynamic_masks
@@ -95,17 +99,40 @@ def refine(frames: int, hw: tuple[int, int], config: str) -> None:
     from monst3r_jax.sam2.load import abstract_variables, sam2_model
     from monst3r_jax.utils import peak_rss_mb
 
-    model = sam2_model(sam2_config(config))
+    cfg = sam2_config(config)
+    model = sam2_model(cfg if image_size is None else cfg.replace(image_size=image_size))
     variables = _random_like(abstract_variables(model))
     jax.block_until_ready(variables)
     rss_weights = peak_rss_mb()
     images, masks = _clip(frames, *hw)
     t = time.perf_counter()
-    out = refine_dynamic_masks(model, variables, images, masks)
+    kw = {} if store == "auto" else {"feature_store": store}  # "auto" also runs checkouts without the option
+    out = refine_dynamic_masks(model, variables, images, masks, **kw)
     total = time.perf_counter() - t
-    print(f"refine {config} {frames} frames {hw[0]}x{hw[1]}: {total:.1f} s ({total / frames:.2f} s/frame, compiles "
+    print(f"refine {config}@{model.cfg.image_size} store={store} {frames} frames {hw[0]}x{hw[1]}: "
+          f"{total:.1f} s ({total / frames:.2f} s/frame, compiles "
           f"included); sam2 pixels {int(out['sam2_masks'].sum())}; peak RSS {peak_rss_mb():.0f} MB "
           f"(weights loaded: {rss_weights:.0f} MB); load {_load()}", flush=True)
+
+
+def rss(clips: list[int], stores: list[str], hw: str, config: str, image_size: int | None) -> None:
+    import re
+
+    me = [sys.executable, os.path.abspath(__file__), "refine", "--hw", hw, "--config", config]
+    # the children import this checkout's monst3r_jax unless PYTHONPATH names another
+    env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", os.path.dirname(os.path.dirname(me[1]))))
+    if image_size is not None:
+        me += ["--image-size", str(image_size)]
+    for store in stores:
+        peaks = []
+        for n in clips:
+            out = subprocess.run(me + ["--frames", str(n), "--feature-store", store], check=True, env=env,
+                                 capture_output=True, text=True).stdout
+            print(out.strip(), flush=True)
+            peaks.append(float(re.search(r"peak RSS (\d+) MB", out).group(1)))
+        slope = np.polyfit(clips, peaks, 1)[0] if len(clips) > 1 else float("nan")
+        print(f"rss store={store}: " + ", ".join(f"{n} frames {p:.0f} MB" for n, p in zip(clips, peaks))
+              + f"; slope {slope:.2f} MB/frame; load {_load()}", flush=True)
 
 
 def load(pt: str, config: str) -> None:
@@ -123,14 +150,19 @@ def load(pt: str, config: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("encoder", "refine", "load", "all"))
+    ap.add_argument("what", choices=("encoder", "refine", "load", "rss", "all"))
     ap.add_argument("--pt", default=None, help="checkpoint for 'load'")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--size", type=int, default=1024, help="encoder input size")
-    ap.add_argument("--hw", default="288x512", help="clip frame size HxW for refine")
-    ap.add_argument("--clips", default="24,65", help="clip lengths for 'all'")
-    ap.add_argument("--config", default="sam2.1_hiera_l")
+    ap.add_argument("--hw", default=None, help="clip frame size HxW for refine (288x512) and rss (144x256)")
+    ap.add_argument("--clips", default=None, help="clip lengths for 'all' (24,65) and 'rss' (8,16,32)")
+    ap.add_argument("--feature-store", default="auto", choices=("auto", "memory", "disk"), help="for refine")
+    ap.add_argument("--stores", default="memory,disk", help="feature-store policies for 'rss'")
+    ap.add_argument("--image-size", type=int, default=None, help="SAM2 input size for refine/rss (rss: 1024)")
+    ap.add_argument("--config", default=None, help="sam2.1_hiera_l (rss: tiny)")
     a = ap.parse_args(argv)
+    if a.what != "rss":
+        a.config, a.hw = a.config or "sam2.1_hiera_l", a.hw or "288x512"
     if a.what == "encoder":
         encoder(a.frames, a.size, a.config)
     elif a.what == "load":
@@ -139,12 +171,15 @@ def main(argv=None) -> int:
         load(a.pt, a.config)
     elif a.what == "refine":
         h, w = (int(v) for v in a.hw.lower().split("x"))
-        refine(a.frames, (h, w), a.config)
+        refine(a.frames, (h, w), a.config, a.feature_store, a.image_size)
+    elif a.what == "rss":
+        rss([int(n) for n in (a.clips or "8,16,32").split(",")], a.stores.split(","), a.hw or "144x256",
+            a.config or "tiny", 1024 if a.image_size is None else a.image_size)
     else:
         me = [sys.executable, os.path.abspath(__file__)]
         subprocess.run(me + ["encoder", "--frames", str(a.frames), "--size", str(a.size), "--config", a.config],
                        check=True)
-        for n in a.clips.split(","):
+        for n in (a.clips or "24,65").split(","):
             subprocess.run(me + ["refine", "--frames", n, "--hw", a.hw, "--config", a.config], check=True)
     return 0
 
