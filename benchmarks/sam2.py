@@ -8,8 +8,9 @@
   moving-square prompt; prints total seconds (first call, compiles included), seconds per frame and peak RSS.
 * ``load --pt FILE``: ``load_sam2`` of a released-layout checkpoint: seconds and peak RSS.
 * ``rss``: peak RSS against clip length for each ``--stores`` policy of the feature store (each run in its own
-  process), ``--clips`` frames (default 8,16,32) of the tiny config at ``--image-size`` 1024 (2 MB of features
-  a frame, hiera-l 16 MB) so it is cheap; prints the least-squares slope in MB per frame.
+  process), ``--clips`` frames (default 8,16,32) of the tiny config with its heads ``--width`` 256 channels wide
+  (hiera-l's) at ``--image-size`` 512: 4 MB of features a frame (hiera-l at 1024: 16 MB) at a small cost;
+  prints the least-squares slope in MB per frame.
 * ``all``: each case above (but load) in its own process (so each peak RSS is its own): the encoder, then the refinement
   of ``--clips`` (default 24 and 65 frames, the demo's lengths).
 
@@ -19,7 +20,7 @@ nothing about the work done, every step runs the same program).
 Usage: python benchmarks/sam2.py encoder [--frames 3] [--size 1024]
        python benchmarks/sam2.py refine --frames 24 [--hw 288x512]
        python benchmarks/sam2.py load --pt sam2.1_hiera_large.pt
-       python benchmarks/sam2.py rss [--clips 8,16,32] [--stores memory,disk] [--config tiny --image-size 1024]
+       python benchmarks/sam2.py rss [--clips 8,16,32] [--stores memory,disk] [--image-size 512 --width 256]
        python benchmarks/sam2.py all [--clips 24,65]
 """
 
@@ -91,7 +92,20 @@ def _clip(n: int, h: int, w: int):
     return images, masks
 
 
-def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", image_size: int | None = None) -> None:
+def _widen(cfg, c: int):
+    """cfg with its heads (FPN, memory attention, memory encoder input) c channels wide: the per-frame
+    feature bytes of a wide model at the cost of a tiny trunk."""
+    ma, me = cfg.memory_attention, cfg.memory_encoder
+    return cfg.replace(
+        neck=cfg.neck.replace(d_model=c, num_pos_feats=c),
+        memory_attention=ma.replace(d_model=c, self_attention=ma.self_attention.replace(embedding_dim=c),
+                                    cross_attention=ma.cross_attention.replace(embedding_dim=c)),
+        memory_encoder=me.replace(in_dim=c, mask_downsampler=me.mask_downsampler.replace(embed_dim=c),
+                                  fuser=me.fuser.replace(dim=c)))
+
+
+def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", image_size: int | None = None,
+           width: int | None = None) -> None:
     import jax
 
     from monst3r_jax.sam2 import refine_dynamic_masks
@@ -100,7 +114,8 @@ def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", i
     from monst3r_jax.utils import peak_rss_mb
 
     cfg = sam2_config(config)
-    model = sam2_model(cfg if image_size is None else cfg.replace(image_size=image_size))
+    cfg = cfg if image_size is None else cfg.replace(image_size=image_size)
+    model = sam2_model(cfg if width is None else _widen(cfg, width))
     variables = _random_like(abstract_variables(model))
     jax.block_until_ready(variables)
     rss_weights = peak_rss_mb()
@@ -109,20 +124,19 @@ def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", i
     kw = {} if store == "auto" else {"feature_store": store}  # "auto" also runs checkouts without the option
     out = refine_dynamic_masks(model, variables, images, masks, **kw)
     total = time.perf_counter() - t
-    print(f"refine {config}@{model.cfg.image_size} store={store} {frames} frames {hw[0]}x{hw[1]}: "
-          f"{total:.1f} s ({total / frames:.2f} s/frame, compiles "
+    print(f"refine {config}@{model.cfg.image_size} C={model.cfg.hidden_dim} store={store} {frames} frames "
+          f"{hw[0]}x{hw[1]}: {total:.1f} s ({total / frames:.2f} s/frame, compiles "
           f"included); sam2 pixels {int(out['sam2_masks'].sum())}; peak RSS {peak_rss_mb():.0f} MB "
           f"(weights loaded: {rss_weights:.0f} MB); load {_load()}", flush=True)
 
 
-def rss(clips: list[int], stores: list[str], hw: str, config: str, image_size: int | None) -> None:
+def rss(clips: list[int], stores: list[str], hw: str, config: str, image_size: int, width: int) -> None:
     import re
 
     me = [sys.executable, os.path.abspath(__file__), "refine", "--hw", hw, "--config", config]
     # the children import this checkout's monst3r_jax unless PYTHONPATH names another
     env = dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", os.path.dirname(os.path.dirname(me[1]))))
-    if image_size is not None:
-        me += ["--image-size", str(image_size)]
+    me += ["--image-size", str(image_size), "--width", str(width)]
     for store in stores:
         peaks = []
         for n in clips:
@@ -158,7 +172,8 @@ def main(argv=None) -> int:
     ap.add_argument("--clips", default=None, help="clip lengths for 'all' (24,65) and 'rss' (8,16,32)")
     ap.add_argument("--feature-store", default="auto", choices=("auto", "memory", "disk"), help="for refine")
     ap.add_argument("--stores", default="memory,disk", help="feature-store policies for 'rss'")
-    ap.add_argument("--image-size", type=int, default=None, help="SAM2 input size for refine/rss (rss: 1024)")
+    ap.add_argument("--image-size", type=int, default=None, help="SAM2 input size for refine/rss (rss: 512)")
+    ap.add_argument("--width", type=int, default=None, help="heads' channels for refine/rss (rss: 256)")
     ap.add_argument("--config", default=None, help="sam2.1_hiera_l (rss: tiny)")
     a = ap.parse_args(argv)
     if a.what != "rss":
@@ -171,10 +186,10 @@ def main(argv=None) -> int:
         load(a.pt, a.config)
     elif a.what == "refine":
         h, w = (int(v) for v in a.hw.lower().split("x"))
-        refine(a.frames, (h, w), a.config, a.feature_store, a.image_size)
+        refine(a.frames, (h, w), a.config, a.feature_store, a.image_size, a.width)
     elif a.what == "rss":
         rss([int(n) for n in (a.clips or "8,16,32").split(",")], a.stores.split(","), a.hw or "144x256",
-            a.config or "tiny", 1024 if a.image_size is None else a.image_size)
+            a.config or "tiny", a.image_size or 512, a.width or 256)
     else:
         me = [sys.executable, os.path.abspath(__file__)]
         subprocess.run(me + ["encoder", "--frames", str(a.frames), "--size", str(a.size), "--config", a.config],

@@ -10,6 +10,7 @@ absent object.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -97,9 +98,11 @@ class SAM2(nn.Module):
     # -- per-frame image features ------------------------------------------------------------------
     def forward_image(self, images) -> dict[str, Any]:
         """images (B, S, S, 3) normalised -> {"pix_feat": (B, h, w, C) un-fused stride-16 feature,
-        "pos": (h, w, C) its sine encoding, "high_res": ((B, 4h, 4w, C/8), (B, 2h, 2w, C/4))}."""
+        "pos": (h, w, C) its sine encoding, "high_res": ((B, 4h, 4w, C/8), (B, 2h, 2w, C/4))}, float32.
+        The encoder computes in cfg.dtype (params float32); the heads always in float32."""
         out = self.image_encoder(images)
-        fpn, pos = out["backbone_fpn"], out["vision_pos_enc"]
+        f32 = functools.partial(jax.tree.map, lambda a: a.astype(jnp.float32))
+        fpn, pos = f32(out["backbone_fpn"]), f32(out["vision_pos_enc"])
         s0, s1 = self.sam_mask_decoder.project_high_res(fpn[0], fpn[1])
         p = pos[-1]
         return {"pix_feat": fpn[-1], "pos": p[0] if p.ndim == 4 else p, "high_res": (s0, s1)}
