@@ -94,8 +94,8 @@ def test_sam2_refiner_passes_frames_in_unit_range(monkeypatch):
 
     seen = {}
 
-    def fake(model, variables, images, masks):
-        seen.update(model=model, images=images)
+    def fake(model, variables, images, masks, feature_store):
+        seen.update(model=model, images=images, feature_store=feature_store)
         s = images[..., 0] > 0.5
         return {"sam2_masks": s, "refined_masks": s | masks, "logits": images[..., 0] - 0.5}
 
@@ -104,7 +104,7 @@ def test_sam2_refiner_passes_frames_in_unit_range(monkeypatch):
     masks = np.zeros((3, 8, 12), bool)
     masks[:, 0] = True
     refined, sam2 = SAM2MaskRefiner("m", "v")(images, masks)
-    assert seen["model"] == "m" and seen["images"].dtype == np.float32
+    assert seen["model"] == "m" and seen["images"].dtype == np.float32 and seen["feature_store"] == "auto"
     np.testing.assert_array_equal(seen["images"], images / np.float32(255))
     np.testing.assert_array_equal(sam2, images[..., 0] > 127.5)
     np.testing.assert_array_equal(refined, sam2 | masks)
