@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from monst3r_jax.sam2.feature_store import FeatureStore
 from monst3r_jax.sam2.image_encoder import IMAGENET_MEAN, IMAGENET_STD
 from monst3r_jax.sam2.resize import resize_bicubic, resize_bilinear
 
@@ -210,8 +211,6 @@ def run_passes(model, variables, images, masks, emit, feature_store: str = "auto
     taken back from a `FeatureStore` (policy `feature_store`, temporary files under `feature_dir`).
     images (N, H, W, 3) float32 in [0, 1], masks (N, H, W) bool. Calls ``emit(p, t, out, tracked)`` with
     the dict of `prompt_frame` (tracked False) or `track_step` (tracked True) of frame t in pass p."""
-    from monst3r_jax.sam2.feature_store import FeatureStore
-
     images, masks = _check(images, masks)
     variables = jax.tree.map(jnp.asarray, variables)  # on the device once, not per call
     n, hgt, wid = masks.shape
