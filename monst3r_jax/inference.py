@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -127,9 +128,25 @@ def _true_shapes(true_shape, n: int, h: int, w: int, model: Any) -> np.ndarray:
     return ts.astype(np.int32)
 
 
+_NAMES = ("pts1", "conf1", "pts2", "conf2")
+_F16_MAX = np.finfo(np.float16).max
+
+
+def _outputs(e: int, h: int, w: int, dtype, sink) -> dict[str, np.ndarray] | None:
+    """Preallocated (E, H, W, 3) / (E, H, W) outputs each batch is written into (None with a sink)."""
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float16, np.float32):
+        raise ValueError(f"out_dtype: expected float16 or float32, got {dtype}")
+    if sink is not None:
+        return None
+    return {name: np.empty((e, h, w, 3) if name.startswith("pts") else (e, h, w), dtype) for name in _NAMES}
+
+
 def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.ndarray, batch_size: int = 16,
                        progress: bool = True, symmetrize: bool | None = None, encode_once: bool = True,
-                       true_shape: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                       true_shape: np.ndarray | None = None, out_dtype=np.float32,
+                       sink: Callable[[np.ndarray, dict[str, np.ndarray]], None] | None = None
+                       ) -> dict[str, np.ndarray] | None:
     """Run `model` on every pair.
 
     images: (N, H, W, 3) float32 in [-1, 1]; pairs: (E, 2) int (view1 index, view2 index).
@@ -137,6 +154,12 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
     (W, H) mark portrait frames stored transposed (ManyAR models with landscape_only=True).
     Returns numpy {'pts1': (E, H, W, 3), 'conf1': (E, H, W), 'pts2': (E, H, W, 3), 'conf2': (E, H, W)};
     pts2 is view2's points in view1's camera.
+    out_dtype: the returned arrays' dtype (np.float16 halves the host memory; values are rounded once,
+    values beyond float16's range are clipped to it).
+    sink: when given, nothing is gathered: each batch's real rows go to ``sink(rows, outputs)`` (rows:
+    (B,) int64 indices into `pairs`, each once over the call; outputs: the four keys above, (B, ...)
+    float32) and the call returns None. Host memory is then one batch, whatever the number of pairs
+    (``monst3r_jax.align.pairs_writer.PairsWriter.write`` streams them to a saved-pairs file).
 
     encode_once=True (default): the encoder runs once per distinct frame (fixed-size batches of
     `batch_size` frames per true_shape group), its tokens are kept on the device, and the
@@ -165,10 +188,7 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
     order = _symmetric_order(pairs) if symmetrize in (None, True) else None
     if symmetrize and order is None:
         raise ValueError("symmetrize=True needs every pair's reverse (j, i) in `pairs`")
-    e_tot = len(pairs)
-    out = {"pts1": np.empty((e_tot, h, w, 3), np.float32), "conf1": np.empty((e_tot, h, w), np.float32),
-           "pts2": np.empty((e_tot, h, w, 3), np.float32), "conf2": np.empty((e_tot, h, w), np.float32)}
-    names = tuple(out)
+    out = _outputs(len(pairs), h, w, out_dtype, sink)
     # pairs grouped by (true_shape1, true_shape2): every batch then has concrete, uniform shapes
     keys = [(tuple(ts_all[i]), tuple(ts_all[j])) for i, j in pairs]
     groups: dict[tuple, list[int]] = {}
@@ -182,8 +202,12 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
         return jax.device_put(x, sh) if sh is not None else jnp.asarray(x)
 
     def store(idx, n_real, res):
-        for name, r in zip(names, res, strict=True):
-            out[name][idx[:n_real]] = np.asarray(r)[:n_real]
+        vals = {name: np.asarray(r)[:n_real] for name, r in zip(_NAMES, res, strict=True)}
+        if sink is not None:
+            sink(idx[:n_real], vals)
+            return
+        for name, v in vals.items():
+            out[name][idx[:n_real]] = np.clip(v, -_F16_MAX, _F16_MAX) if out[name].dtype == np.float16 else v
 
     if not encode_once:
         jobs = []
