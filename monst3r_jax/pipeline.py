@@ -88,6 +88,18 @@ def predict_pairs(frames: Frames, model, params, edges: np.ndarray, batch_size: 
                      conf2=out["conf2"], images=frames.images)
 
 
+def predict_pairs_to_file(path, frames: Frames, model, params, edges: np.ndarray, batch_size: int = 16,
+                          progress: bool = True, meta: str = "") -> None:
+    """Network on every edge, streamed into the saved-pairs file ``path`` (`PairsWriter`): the host holds
+    one batch of outputs, not the clip's; ``load_pairs(path)`` equals `predict_pairs`' result."""
+    from monst3r_jax.align.pairs_writer import PairsWriter
+    from monst3r_jax.inference import pairwise_inference
+
+    with PairsWriter(path, edges, frames.images, meta=meta) as writer:
+        pairwise_inference(model, params, frames.normalized(), edges, batch_size=batch_size, progress=progress,
+                           sink=lambda rows, out: writer.write(rows, **out))
+
+
 def _pair_viewer_reconstruction(pairs: PairsData) -> Reconstruction:
     from monst3r_jax.align.mst import image_confidence
     from monst3r_jax.geometry.pair_viewer import pair_viewer
