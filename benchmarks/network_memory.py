@@ -97,8 +97,9 @@ def full_size(args) -> dict:
     model = AsymmetricCroCo3DStereo(model_config("ViTLarge_BaseDecoder_512_dpt"))
     h, w, bs = args.height, args.width, args.batch_size
     img = jax.ShapeDtypeStruct((bs, h, w, 3), jnp.float32)
-    ts = np.array([[h, w]] * bs, np.int32)
-    pshape = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), img, img, ts, ts))["params"]
+    p, ts = 2 * model.config.patch_size, np.array([[32, 32]], np.int32)
+    pshape = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), jnp.zeros((1, p, p, 3)),
+                                               jnp.zeros((1, p, p, 3)), ts, ts))["params"]
     param_mb = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(pshape)) / 2**20
     enc, _, _ = _compiled_encode(model, bs, h, w, (h, w), 1)
     f, q = jax.eval_shape(enc, pshape, img)
@@ -127,8 +128,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", default="memory", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, default=8, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    sys.path[:0] = [str(HERE.parent), str(HERE)]  # this checkout's package
     if args.child:
-        sys.path.insert(0, str(HERE))
         print("RESULT " + json.dumps(child(args)), flush=True)
         return 0
     rows = []
@@ -136,7 +137,8 @@ def main(argv=None) -> int:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE.parent), os.environ.get("PYTHONPATH", "")])}
     common = ["--config", args.config, "--height", str(args.height), "--width", str(args.width),
               "--batch-size", str(args.batch_size)] + (["--tmp", args.tmp] if args.tmp else [])
-    for mode in args.modes.split(","):
+    modes = [m for m in args.modes.split(",") if m]
+    for mode in modes:
         for n in map(int, args.frames.split(",")):
             r = subprocess.run([sys.executable, __file__, "--child", "--mode", mode, "--n", str(n)] + common,
                                capture_output=True, text=True, env=env)
@@ -148,7 +150,7 @@ def main(argv=None) -> int:
             print(f"{mode:8s} frames {n:4d} pairs {row['pairs']:5d}  before {row['base_mb']:7.0f} MB  "
                   f"stage peak {row['peak_mb']:7.0f} MB (+{row['stage_mb']:6.0f})  {row['wall_s']:6.1f} s", flush=True)
     fits = {}
-    for mode in args.modes.split(","):
+    for mode in modes:
         pts = [(r["pairs"], r["stage_mb"]) for r in rows if r["mode"] == mode]
         if len(pts) >= 2:
             slope, icpt = np.polyfit(*np.array(pts).T, 1)

@@ -196,12 +196,14 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
             flow_backend = make_flow_backend(config.flow, config.flow_weights, progress=config.progress)
             times["flow model"] = time.perf_counter() - t
     t = time.perf_counter()
-    pairs = predict_pairs(frames, model, params, edges, config.batch_size, config.progress)
-    times["network"] = time.perf_counter() - t
-    if save_pairs is not None:
-        from monst3r_jax.align.pairs_io import save_pairs as _save
+    if save_pairs is None:
+        pairs = predict_pairs(frames, model, params, edges, config.batch_size, config.progress)
+    else:  # streamed: the network stage holds one batch; the file then loads bit-identical pairs
+        from monst3r_jax.align.pairs_io import load_pairs
 
-        _save(save_pairs, pairs)
+        predict_pairs_to_file(save_pairs, frames, model, params, edges, config.batch_size, config.progress)
+        pairs = load_pairs(save_pairs)
+    times["network"] = time.perf_counter() - t
     t = time.perf_counter()
     if config.mode == "feedforward":
         rec = _feedforward_reconstruction(pairs, ref=n // 2)

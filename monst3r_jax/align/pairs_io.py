@@ -19,7 +19,8 @@ key                shape               dtype      meaning
 =================  ==================  =========  ============================================================
 
 ``load_pairs`` validates every key and raises a one-line ``ValueError`` naming the file, key and shape.
-``save_pairs`` writes atomically (temporary file in the same folder + ``os.replace``).
+``save_pairs`` writes atomically (temporary file in the same folder + ``os.replace``);
+``pairs_writer.PairsWriter`` writes the same file batch by batch (the network's outputs never all in memory).
 """
 
 from __future__ import annotations
