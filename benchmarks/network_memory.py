@@ -93,6 +93,7 @@ def full_size(args) -> dict:
     from monst3r_jax.config import model_config
     from monst3r_jax.inference import _compiled_decode, _compiled_encode
     from monst3r_jax.model.croco import AsymmetricCroCo3DStereo
+    from monst3r_jax.utils import peak_rss_mb
 
     model = AsymmetricCroCo3DStereo(model_config("ViTLarge_BaseDecoder_512_dpt"))
     h, w, bs = args.height, args.width, args.batch_size
@@ -104,11 +105,13 @@ def full_size(args) -> dict:
     enc, _, _ = _compiled_encode(model, bs, h, w, (h, w), 1)
     f, q = jax.eval_shape(enc, pshape, img)
     dec, _, _ = _compiled_decode(model, bs, h, w, (h, w), (h, w), 1)
-    out = {"param_mb": param_mb, "token_mb_per_frame": (f.size * 4 + q.size * 4) / bs / 2**20}
+    mb = 2**-20
+    tok = (f.size * f.dtype.itemsize + q.size * q.dtype.itemsize) * mb
+    out = {"param_mb": param_mb, "token_mb_per_frame": tok / bs,
+           "encode_io_mb": img.size * 4 * mb + tok, "decode_io_mb": 2 * tok + bs * h * w * 8 * 4 * mb}
     for name, fn, a in (("encode", enc, (pshape, img)), ("decode", dec, (pshape, f, q, f, q))):
-        m = fn.lower(*a).compile().memory_analysis()
-        out[f"{name}_temp_mb"] = m.temp_size_in_bytes / 2**20
-        out[f"{name}_io_mb"] = (m.argument_size_in_bytes - param_mb * 2**20 + m.output_size_in_bytes) / 2**20
+        out[f"{name}_temp_mb"] = fn.lower(*a).compile().memory_analysis().temp_size_in_bytes * mb
+    out["compile_process_peak_mb"] = peak_rss_mb()  # nothing materialised: runtime + compiler peak
     return out
 
 
@@ -160,7 +163,8 @@ def main(argv=None) -> int:
     if args.full_size:
         fs = full_size(args)
         print("full size: " + ", ".join(f"{k} {v:.1f}" for k, v in fs.items()))
-        fixed = (fs["param_mb"] + fs["token_mb_per_frame"] * args.target_frames
+        # tokens twice: the per-batch encoder outputs and their concatenation, for a moment
+        fixed = (fs["param_mb"] + 2 * fs["token_mb_per_frame"] * args.target_frames
                  + max(fs["encode_temp_mb"] + fs["encode_io_mb"], fs["decode_temp_mb"] + fs["decode_io_mb"]))
         for mode, (_, slope) in fits.items():
             print(f"full size, {args.target_frames} frames / {args.target_pairs} pairs, {mode:8s}: params + tokens "
