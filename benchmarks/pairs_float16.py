@@ -1,6 +1,7 @@
 """What float16 pairs would cost the alignment: the bench scene's pairs rounded to float16 and back, aligned.
 
-For each scene: the saved-pairs file (``align_e2e.export``), its relative float16 rounding error per key, then
+For each scene: the saved-pairs file (``align_e2e.export``), its float16 rounding error per key (relative to
+|point| or conf), then
 ``monst3r-jax align`` (a fresh process, ``align_e2e.timed_align``) on the float32 pairs and on copies with
 ``pts`` (pts1, pts2) or all four keys rounded through float16; ATE / AbsRel / mask IoU against ``gt.npz``.
 
@@ -38,7 +39,10 @@ def main(argv=None) -> int:
         d = load_pairs(src)
         for k in ("pts1", "pts2", "conf1", "conf2"):
             a = getattr(d, k)
-            rel = np.abs(a.astype(np.float16).astype(np.float32) - a) / np.maximum(np.abs(a), 1e-30)
+            err = np.abs(a.astype(np.float16).astype(np.float32) - a)
+            # points: against the point's norm (a coordinate near 0 has a large relative but tiny absolute error)
+            scale = np.linalg.norm(a, axis=-1, keepdims=True) if k.startswith("pts") else np.abs(a)
+            rel = err / np.maximum(scale, 1e-30)
             print(f"{scene} {k}: max |x| {np.abs(a).max():.4g}, float16 relative error max {rel.max():.2e} "
                   f"mean {rel.mean():.2e}", flush=True)
         for name, keys in VARIANTS.items():
