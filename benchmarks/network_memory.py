@@ -5,7 +5,7 @@ enough for hundreds of pairs at 288x512), random frames, the reconstruct default
 (swinstride-5-noncyclic, symmetrised), then one network stage:
 
 * ``memory``: ``pipeline.predict_pairs`` (float32 pairs gathered on the host, what ``reconstruct`` does);
-* ``float16``: ``pairwise_inference(out_dtype=np.float16)``;
+* ``float16``: ``pairwise_inference(pts_dtype=np.float16)`` (float16 points, float32 confidences);
 * ``file``: ``pipeline.predict_pairs_to_file`` (each batch written to the saved-pairs file).
 
 A 0.05 s sampler thread gives the stage's peak RSS above the RSS before it. A least-squares line over the
@@ -72,7 +72,7 @@ def child(args) -> dict:
             held = predict_pairs(frames, model, params, edges, args.batch_size, progress=False)
         elif args.mode == "float16":
             held = pairwise_inference(model, params, frames.normalized(), edges, batch_size=args.batch_size,
-                                      progress=False, out_dtype=np.float16)
+                                      progress=False, pts_dtype=np.float16)
         else:
             predict_pairs_to_file(pathlib.Path(tmp) / "pairs.npz", frames, model, params, edges, args.batch_size,
                                   progress=False)

@@ -132,19 +132,21 @@ _NAMES = ("pts1", "conf1", "pts2", "conf2")
 _F16_MAX = np.finfo(np.float16).max
 
 
-def _outputs(e: int, h: int, w: int, dtype, sink) -> dict[str, np.ndarray] | None:
-    """Preallocated (E, H, W, 3) / (E, H, W) outputs each batch is written into (None with a sink)."""
-    dtype = np.dtype(dtype)
-    if dtype not in (np.float16, np.float32):
-        raise ValueError(f"out_dtype: expected float16 or float32, got {dtype}")
+def _outputs(e: int, h: int, w: int, pts_dtype, sink) -> dict[str, np.ndarray] | None:
+    """Preallocated (E, H, W, 3) points / (E, H, W) float32 confidences each batch is written into
+    (None with a sink)."""
+    pts_dtype = np.dtype(pts_dtype)
+    if pts_dtype not in (np.float16, np.float32):
+        raise ValueError(f"pts_dtype: expected float16 or float32, got {pts_dtype}")
     if sink is not None:
         return None
-    return {name: np.empty((e, h, w, 3) if name.startswith("pts") else (e, h, w), dtype) for name in _NAMES}
+    return {name: np.empty((e, h, w, 3), pts_dtype) if name.startswith("pts") else np.empty((e, h, w), np.float32)
+            for name in _NAMES}
 
 
 def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.ndarray, batch_size: int = 16,
                        progress: bool = True, symmetrize: bool | None = None, encode_once: bool = True,
-                       true_shape: np.ndarray | None = None, out_dtype=np.float32,
+                       true_shape: np.ndarray | None = None, pts_dtype=np.float32,
                        sink: Callable[[np.ndarray, dict[str, np.ndarray]], None] | None = None
                        ) -> dict[str, np.ndarray] | None:
     """Run `model` on every pair.
@@ -154,8 +156,9 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
     (W, H) mark portrait frames stored transposed (ManyAR models with landscape_only=True).
     Returns numpy {'pts1': (E, H, W, 3), 'conf1': (E, H, W), 'pts2': (E, H, W, 3), 'conf2': (E, H, W)};
     pts2 is view2's points in view1's camera.
-    out_dtype: the returned arrays' dtype (np.float16 halves the host memory; values are rounded once,
-    values beyond float16's range are clipped to it).
+    pts_dtype: the returned points' dtype; np.float16 takes the host memory from 32 to 20 bytes per pixel
+    and pair (rounded once, clipped to float16's range). Confidences stay float32: rounding them moved
+    room_orbit's LM ATE by 0.7 %, rounding the points left it unchanged (benchmarks/pairs_float16.py).
     sink: when given, nothing is gathered: each batch's real rows go to ``sink(rows, outputs)`` (rows:
     (B,) int64 indices into `pairs`, each once over the call; outputs: the four keys above, (B, ...)
     float32) and the call returns None. Host memory is then one batch, whatever the number of pairs
@@ -188,7 +191,7 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
     order = _symmetric_order(pairs) if symmetrize in (None, True) else None
     if symmetrize and order is None:
         raise ValueError("symmetrize=True needs every pair's reverse (j, i) in `pairs`")
-    out = _outputs(len(pairs), h, w, out_dtype, sink)
+    out = _outputs(len(pairs), h, w, pts_dtype, sink)
     # pairs grouped by (true_shape1, true_shape2): every batch then has concrete, uniform shapes
     keys = [(tuple(ts_all[i]), tuple(ts_all[j])) for i, j in pairs]
     groups: dict[tuple, list[int]] = {}

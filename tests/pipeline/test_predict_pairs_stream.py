@@ -53,11 +53,12 @@ def test_sink_and_float16(setup):
                               sink=sink) is None
     assert (seen == 1).all()
     half = pairwise_inference(model, params, frames.normalized(), edges, batch_size=3, progress=False,
-                              out_dtype=np.float16)
-    for k in KEYS:  # rounded once from the float32 outputs
-        assert half[k].dtype == np.float16 and np.array_equal(half[k], getattr(ref, k).astype(np.float16)), k
-    with pytest.raises(ValueError, match="out_dtype: expected float16 or float32"):
-        pairwise_inference(model, params, frames.normalized(), edges, out_dtype=np.int8, progress=False)
+                              pts_dtype=np.float16)
+    for k in KEYS:  # points rounded once from the float32 outputs, confidences as they are
+        want = getattr(ref, k).astype(np.float16 if k.startswith("pts") else np.float32)
+        assert half[k].dtype == want.dtype and np.array_equal(half[k], want), k
+    with pytest.raises(ValueError, match="pts_dtype: expected float16 or float32"):
+        pairwise_inference(model, params, frames.normalized(), edges, pts_dtype=np.int8, progress=False)
 
 
 def test_interrupted_stream_leaves_nothing(setup, tmp_path, monkeypatch):
