@@ -46,17 +46,15 @@ gradients run on the camera Schur complement ``S = C - B^T Dd^-1 B`` (K unknowns
 This takes the stiff per-pixel curvatures (1/||r|| of the norms) out of the iteration, so CG converges
 in O(K) iterations at most, independently of H W.
 
-Cost of one backward pass: ``(3 + 2 n_cg)`` HVPs (diagonal, right-hand side, back-substitution, CG) plus
-one forward-over-reverse product for the data cotangent. Eagerly (``jax.grad`` outside jit) each operator is
-compiled once and the CG loop runs on the host; under ``jax.jit`` the same algebra uses
-``jax.scipy.sparse.linalg.cg`` (one larger XLA graph, slower to compile). Memory: that of
-``jax.grad(objective)`` plus a few (N, H, W) and (K,) vectors. The CG has no preconditioner; its iteration
-count grows with the conditioning of S (K = 6N + 1 + 7E).
+One backward pass costs ``(3 + 2 n_cg)`` HVPs (diagonal, right-hand side, back-substitution, CG) plus one
+forward-over-reverse product for the data cotangent. Eagerly (``jax.grad`` outside jit) each operator is
+compiled once and the CG loop runs on the host; under ``jax.jit`` the same algebra uses ``jax.scipy.sparse.linalg.cg``
+(one larger XLA graph, slower to compile). Memory: that of ``jax.grad(objective)`` plus a few (N, H, W) and (K,)
+vectors. The CG has no preconditioner; its iteration count grows with the conditioning of S (K = 6N + 1 + 7E).
 
-Regulariser: ``damping`` (default 0) solves ``(H + mu I) x = u`` with mu = ``damping`` x a curvature scale
-(a bias, only for a near-singular H). Pixels with no positive depth curvature are treated as held.
-Accuracy: the IRLS-LM stops at a round-off floor; :func:`newton_polish` (exact Newton steps with the same
-solve) goes below it (tests/align/test_implicit.py: finite differences of the polished re-solve).
+Regulariser: ``damping`` (default 0) solves ``(H + mu I) x = u``, mu = ``damping`` x a curvature scale (a bias,
+only for a near-singular H); pixels with no positive depth curvature are held. Accuracy: the IRLS-LM stops at a
+round-off floor; :func:`newton_polish` (exact Newton steps, same solve) goes below it (tests/align/test_implicit.py).
 """
 
 from __future__ import annotations
