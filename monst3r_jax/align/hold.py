@@ -94,7 +94,7 @@ class Hold:
             if fixed_frame is None:
                 fixed_frame = self.gauge_frame
             if fixed_frame is None:
-                fixed_frame = int(np.argmin(np.abs(np.asarray(params.poses[:, 4:7])).sum(-1)))
+                fixed_frame = int(np.argmin(np.abs(np.asarray(params.poses)[:, 4:7]).sum(-1)))
             if not 0 <= int(fixed_frame) < n:
                 raise ValueError(f"fixed_frame must be in 0..{n - 1}, got {fixed_frame}")
             gauge = int(fixed_frame)

@@ -328,7 +328,7 @@ def aligned_params(params0: AlignParams, data: AlignData, cfg: AlignConfig, lm: 
     a stationary point: solve to a tight ``lm.rtol`` when the gradient matters. Returns ``params`` or
     ``(params, solution)`` (the `Solution`) with ``return_info``.
     """
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((params0, data))):
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(params0)):  # the hold reads params0's values
         raise TypeError("aligned_params: runs the LM loop eagerly and cannot be traced (jax.jit/vmap/jvp); "
                         "solve with LMSolver and differentiate implicit_attach(p_star, ...) instead")
     if hold is None:
