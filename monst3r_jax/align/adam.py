@@ -1,10 +1,14 @@
-"""The paper's solver: Adam over (pw_poses, depths, poses, focals), the whole loop in one jitted scan.
+"""The paper's solver: Adam over (pw_poses, depths, poses, focals), the loop as jitted scans of equal chunks.
 
 PIPELINE §5.10 / bench README §8.8: iteration ``it`` uses ``lr = lr_at(cfg, it)`` (linear or cosine in
 t = it / niter), evaluates the objective at ``epoch = it`` (which switches the flow term on at
 ``cfg.flow_start_iter`` and gates it per iteration), then takes one torch-style Adam step
 (betas 0.9/0.9, eps 1e-8, no weight decay, bias corrections as ``torch.optim.Adam``). The recorded loss of
 an iteration is the one computed *before* its step, like the official curves.
+
+The loop runs as chunks of at most `ADAM_CHUNK` iterations, one compiled program for all (the last chunk is
+padded with masked steps): Python regains control between chunks, so Ctrl-C takes effect within a chunk and
+the progress hook (`align.progress`) reports the objective there. The iterates equal one scan's exactly.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from monst3r_jax.align.config import AlignConfig, lr_at
 from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
+from monst3r_jax.align.progress import report
 from monst3r_jax.align.solution import AdamHistory, Problem, Solution, Stop
 
 
@@ -50,14 +55,20 @@ def adam_update(params: AlignParams, grads: AlignParams, state: AdamState, lr, c
     return new, AdamState(m=m, v=v, step=t)
 
 
-def _loop(params, data, cfg, frozen, state, start, n_steps):
+# ~1 s per chunk at the bench size (a 300-iteration solve of 24 frames takes ~1.5 min unloaded)
+ADAM_CHUNK = 25
+
+
+def _loop(params, data, cfg, frozen, state, start, end, n_steps):
+    """``n_steps`` iterations from ``start``; those at ``it >= end`` leave params and state unchanged."""
     vg = jax.value_and_grad(lambda p, it: objective(p, data, cfg, it), has_aux=True)
 
     def step(carry, it):
         p, st = carry
         lr = lr_at(cfg, it.astype(jnp.float32))
         (total, terms), g = vg(p, it)
-        p, st = adam_update(p, g, st, lr, cfg, frozen)
+        new = adam_update(p, g, st, lr, cfg, frozen)
+        p, st = jax.tree.map(lambda a, b: jnp.where(it < end, a, b), new, (p, st))
         return (p, st), dict(total=total, lr=lr, **terms)
 
     its = start + jnp.arange(n_steps, dtype=jnp.int32)
@@ -68,9 +79,18 @@ def _loop(params, data, cfg, frozen, state, start, n_steps):
 _loop_jit = jax.jit(_loop, static_argnames=("cfg", "n_steps"))
 
 
+def chunk_size(n_steps: int, max_chunk: int = ADAM_CHUNK) -> int:
+    """The chunk length for ``n_steps`` iterations: ceil(n / ceil(n / max_chunk)), so that the padding of the
+    last chunk is below the number of chunks (300 -> 12 x 25, 299 -> 12 x 25 with one masked step)."""
+    n_chunks = max(1, -(-n_steps // max_chunk))
+    return max(1, -(-n_steps // n_chunks))
+
+
 def adam_solve(params: AlignParams, data: AlignData, cfg: AlignConfig, frozen: AlignParams | None = None,
-               state: AdamState | None = None, start_iter: int = 0, n_steps: int | None = None):
-    """Run Adam iterations ``start_iter .. start_iter + n_steps - 1`` (default: all ``cfg.niter``).
+               state: AdamState | None = None, start_iter: int = 0, n_steps: int | None = None,
+               max_chunk: int = ADAM_CHUNK):
+    """Run Adam iterations ``start_iter .. start_iter + n_steps - 1`` (default: all ``cfg.niter``), as chunks
+    of `chunk_size` iterations (module docstring; ``max_chunk >= n_steps``: one scan).
 
     Returns ``(params, adam_state, history)``; history maps total, align_i, align_j, temporal, flow_i,
     flow_j, flow_used, lr to (n_steps,) arrays (values before each step).
@@ -82,7 +102,18 @@ def adam_solve(params: AlignParams, data: AlignData, cfg: AlignConfig, frozen: A
         state = adam_init(params)
     if frozen is not None:
         jax.tree.map(lambda f, p: jnp.broadcast_shapes(jnp.shape(f), jnp.shape(p)), frozen, params)
-    return _loop_jit(params, data, cfg, frozen, state, jnp.int32(start_iter), n_steps=n_steps)
+    size = chunk_size(n_steps, max_chunk)
+    end = start_iter + n_steps
+    hists = []
+    for it in range(start_iter, max(end, start_iter + 1), size):
+        params, state, hist = _loop_jit(params, data, cfg, frozen, state, jnp.int32(it), jnp.int32(end),
+                                        n_steps=size)
+        hists.append(hist)
+        done = min(it + size, end)  # the wait here also lets Ctrl-C in between chunks
+        report("iteration", solver="adam", iteration=done, of=cfg.niter,
+               objective=float(hist["total"][max(done - it - 1, 0)]))
+    hist = {k: jnp.concatenate([h[k] for h in hists])[:n_steps] for k in hists[0]}
+    return params, state, hist
 
 
 @dataclasses.dataclass(frozen=True)
