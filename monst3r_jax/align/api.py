@@ -24,6 +24,7 @@ from monst3r_jax.align.mst import mst_init
 from monst3r_jax.align.objective import make_align_data
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.params import decoded
+from monst3r_jax.align.progress import reports_progress
 from monst3r_jax.align.result import AlignHistory, AlignResult, Preset
 from monst3r_jax.align.solution import Problem
 from monst3r_jax.align.solvers import resolve_solver
@@ -56,6 +57,7 @@ def _update_and_resolve(sol, solver, pairs, data, cfg, kcfg, init_masks, resolve
     return masks, data, sols
 
 
+@reports_progress
 def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=None, parity: bool = False,
                  dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,
                  progress: bool = True, clean: bool = True, update_masks: bool = True, resolve_masks: bool = True,

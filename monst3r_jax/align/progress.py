@@ -15,13 +15,14 @@ from collections.abc import Callable
 
 Hook = Callable[..., None]
 
-_HOOK: contextvars.ContextVar[Hook | None] = contextvars.ContextVar("monst3r_jax_align_progress", default=None)
+_UNSET = object()  # no caller chose: the driver's ``progress`` flag decides (`reports_progress`)
+_HOOK: contextvars.ContextVar = contextvars.ContextVar("monst3r_jax_align_progress", default=_UNSET)
 
 
 def report(event: str, **fields) -> None:
     """Passes the event to the current hook (none: nothing)."""
     hook = _HOOK.get()
-    if hook is not None:
+    if hook is not None and hook is not _UNSET:
         hook(event, **fields)
 
 
@@ -61,7 +62,7 @@ def reports_progress(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        if _HOOK.get() is not None:
+        if _HOOK.get() is not _UNSET:
             return fn(*args, **kwargs)
         with reporting(print_hook if kwargs.get("progress", True) else None):
             return fn(*args, **kwargs)

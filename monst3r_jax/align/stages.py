@@ -18,6 +18,7 @@ from monst3r_jax.align.mst import image_confidence
 from monst3r_jax.align.objective import flow_enabled, loss_report, objective
 from monst3r_jax.align.pairs_io import PairsData, flow_array
 from monst3r_jax.align.params import AlignParams
+from monst3r_jax.align.progress import report
 from monst3r_jax.align.solution import Problem, Solution, Stop
 from monst3r_jax.geometry.unproject import unproject_np
 from monst3r_jax.jit import persistent_cache_enabled
@@ -27,12 +28,16 @@ from monst3r_jax.utils import release_memory
 
 @contextlib.contextmanager
 def stage(timings: dict, name: str):
-    """Adds the wall time of the block to ``timings[name]`` (seconds)."""
+    """Adds the wall time of the block to ``timings[name]`` (seconds); reports its start and end
+    (`align.progress`)."""
+    report("stage", name=name, state="start")
     t = time.perf_counter()
     try:
         yield
     finally:
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t
+        dt = time.perf_counter() - t
+        timings[name] = timings.get(name, 0.0) + dt
+    report("stage", name=name, state="end", seconds=dt)
 
 
 def release(cfg: AlignConfig) -> None:
@@ -63,18 +68,30 @@ def _start_flow(pairs: PairsData, progress: bool):
     from monst3r_jax.flow import DISFlow
 
     pool = ThreadPoolExecutor(max_workers=1)
-    job = pool.submit(DISFlow(progress=progress, num_workers=1), pairs.images, pairs.edges)
+    job = pool.submit(_timed, DISFlow(progress=progress, num_workers=1), pairs.images, pairs.edges)
     pool.shutdown(wait=False)
     return job
 
 
-def _finish_flow(pairs: PairsData, flow_job, flow_backend, progress: bool) -> PairsData:
+def _timed(fn, *args):
+    """``(fn(*args), its wall time in seconds)``."""
+    t = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t
+
+
+def _finish_flow(pairs: PairsData, flow_job, flow_backend, progress: bool, timings: dict) -> PairsData:
+    """The flows of the thread started by `_start_flow` (or computed here): ``timings['flow']`` gets the flow's
+    own time, ``timings['flow_wait']`` (thread only) the time spent waiting for it after the mask stage."""
+    t = time.perf_counter()
     if flow_job is not None:
-        fij, fji = flow_job.result()  # re-raises a failure of the flow thread here
+        (fij, fji), dt = flow_job.result()  # re-raises a failure of the flow thread here
+        timings["flow_wait"] = timings.get("flow_wait", 0.0) + time.perf_counter() - t
     else:
         from monst3r_jax.flow import DISFlow
 
-        fij, fji = (flow_backend or DISFlow(progress=progress))(pairs.images, pairs.edges)
+        (fij, fji), dt = _timed(flow_backend or DISFlow(progress=progress), pairs.images, pairs.edges)
+    timings["flow"] = timings.get("flow", 0.0) + dt
     return dataclasses.replace(pairs, flow_ij=flow_array(fij), flow_ji=flow_array(fji))
 
 
@@ -85,7 +102,7 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
     masks are given or stored in the pairs.
 
     Returns ``(pairs with flows, (N, H, W) bool masks, whether they are self masks)``; adds the stage times
-    'dynamic_masks' and 'flow' (with the flow thread: only the wait for it) to ``timings``."""
+    'dynamic_masks', 'flow' (the flow's own time) and, with the flow thread, 'flow_wait' to ``timings``."""
     use_flow = cfg.flow_loss_weight > 0
     self_masks = dynamic_masks is None and pairs.dynamic_masks is None and use_flow
     geometry = None
@@ -104,8 +121,9 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
                                            min(mask_cfg.chunk, PAIR_VIEWER_CHUNK), min_conf_thr=cfg.min_conf_thr)
             release(cfg)
     if use_flow and pairs.flow_ij is None:
-        with stage(timings, "flow"):
-            pairs = _finish_flow(pairs, flow_job, flow_backend, progress)
+        report("stage", name="flow", state="start")
+        pairs = _finish_flow(pairs, flow_job, flow_backend, progress, timings)
+        report("stage", name="flow", state="end", seconds=timings["flow"])
         release_memory()
     if dynamic_masks is not None:
         return pairs, np.asarray(dynamic_masks, bool), self_masks
@@ -154,11 +172,22 @@ def run_solver(solver, params0: AlignParams, problem: Problem, hold: Hold | None
     """``solver.solve`` to completion (device work included); reports a non-finite stop."""
     sol = solver.solve(params0, problem, hold)
     jax.block_until_ready(sol.params)
+    report("solve", solver=getattr(solver, "name", "solver"), iterations=_iterations(sol), objective=sol.objective,
+           stop=str(sol.stop))
     if sol.stop == Stop.NON_FINITE:
         warnings.warn(f"alignment: the {getattr(solver, 'name', 'solver')} solver met non-finite values and "
                       f"stopped at its last finite iterate (objective {sol.objective:.6g})", RuntimeWarning,
                       stacklevel=2)
     return sol
+
+
+def _iterations(sol: Solution) -> int:
+    """The iteration count of a solve, from its history."""
+    h = sol.history
+    arr = getattr(h, "total", None)
+    if arr is None:
+        arr = getattr(h, "objective", None)
+    return 0 if arr is None else int(np.shape(arr)[0])
 
 
 def final_objective(sol: Solution, params: AlignParams, data, cfg: AlignConfig) -> dict:

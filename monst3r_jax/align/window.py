@@ -55,6 +55,7 @@ from monst3r_jax.align.params import (
     encode_params,
     encode_rigid,
 )
+from monst3r_jax.align.progress import reports_progress
 from monst3r_jax.align.result import AlignHistory, AlignResult, Preset
 from monst3r_jax.align.solution import Problem, Stop
 from monst3r_jax.align.solvers import resolve_solver, solver_from_name
@@ -304,6 +305,7 @@ def _check_preset(preset: Preset | None, pairs: PairsData, ws: int) -> int:
     return m
 
 
+@reports_progress
 def global_align_windowed(pairs: PairsData, config: AlignConfig | None = None, window_size: int | None = None,
                           overlap_ratio: float | None = None, solver=None, parity: bool = False,
                           dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,

@@ -115,7 +115,9 @@ def run(args) -> int:
 
         k = window_overlap(cfg.window_size, cfg.window_overlap_ratio)
         preset = Preset.from_reconstruction(read_output_folder(args.prev_output), k, source=str(args.prev_output))
-    res = global_align(pairs, cfg, parity=args.parity, preset=preset, mask_refiner=refiner, flow_backend=flow_backend)
+    with con.reporting():  # the alignment stages and solver objectives
+        res = global_align(pairs, cfg, parity=args.parity, preset=preset, mask_refiner=refiner,
+                           flow_backend=flow_backend)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
     rec = res.to_reconstruction(images, {"pairs": n_edges, "flow": flow}, dynamic_masks=output_masks(res, args.parity))

@@ -68,6 +68,15 @@ class Console:
         """Whether progress bars may be shown."""
         return not (self.quiet or self.json)
 
+    def reporting(self):
+        """A context for the alignment's progress events (`align.progress`): text lines, JSON lines, or none
+        (``--quiet``)."""
+        from monst3r_jax.align.progress import format_event, reporting
+
+        if self.quiet and not self.json:
+            return reporting(None)
+        return reporting(lambda event, **f: self._emit(event, **f) if self.json else self.info(format_event(event, f)))
+
     def _emit(self, event: str, **fields) -> None:
         print(json.dumps({"event": event, **fields}, default=str), flush=True)
 
@@ -111,8 +120,10 @@ def summary_fields(meta: dict) -> dict:
     for k, v in meta.items():
         if k in ("command", "warnings"):
             continue
-        if k == "time flow (s)" and "time dynamic_masks (s)" in meta:
-            v = f"{v} (DIS flow runs beside the mask stage; this is the wait after it)"
+        if k == "time flow_wait (s)":
+            continue
+        if k == "time flow (s)" and "time flow_wait (s)" in meta:
+            v = f"{v} (on a thread beside the mask stage; waited {meta['time flow_wait (s)']} after it)"
         out[k] = v
     return out
 

@@ -131,7 +131,8 @@ def run(args) -> int:
 
     model, params = load_model(args.weights)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
-    rec = reconstruct(frames, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
+    with con.reporting():  # the alignment stages and solver objectives
+        rec = reconstruct(frames, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
     rec.meta["time load (s)"] = f"{t_load:.2f}"  # the frames were loaded here, before the weights
     write_result(args, con, rec, {"input": str(pathlib.Path(args.input).resolve()), "weights": args.weights,
                                   "command": command_line(), "date": now(), "graph": graph},
