@@ -184,10 +184,10 @@ def run_solver(solver, params0: AlignParams, problem: Problem, hold: Hold | None
 def _iterations(sol: Solution) -> int:
     """The iteration count of a solve, from its history."""
     h = sol.history
-    arr = getattr(h, "total", None)
-    if arr is None:
-        arr = getattr(h, "objective", None)
-    return 0 if arr is None else int(np.shape(arr)[0])
+    for field in ("total", "inner_steps", "objective"):  # Adam, optimistix (objective has the start), LM
+        if hasattr(h, field):
+            return int(np.shape(getattr(h, field))[0])
+    return 0
 
 
 def final_objective(sol: Solution, params: AlignParams, data, cfg: AlignConfig) -> dict:
