@@ -86,13 +86,13 @@ def _solve(p0, data, cfg):
     loss0 = float(jax.jit(objective, static_argnums=(2, 3))(p0, data, c0, 0)[0])
     if cfg.niter == 0:
         return dict(params=p0, loss0=loss0, lossN=loss0, compile_s=0.0, s_per_iter=float("nan"), flow_iters=0)
-    # ahead-of-time compile of the exact adam_solve program, so compile and run times are separate
+    # ahead-of-time compile of adam_solve's loop as one chunk of all iterations, so compile and run times are separate
     t0 = time.perf_counter()
-    st, start = adam_init(p0), jnp.int32(0)
-    run = _loop_jit.lower(p0, data, cfg, None, st, start, n_steps=cfg.niter).compile()
+    st, start, end = adam_init(p0), jnp.int32(0), jnp.int32(cfg.niter)
+    run = _loop_jit.lower(p0, data, cfg, None, st, start, end, n_steps=cfg.niter).compile()
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    p, _, hist = run(p0, data, None, st, start)
+    p, _, hist = run(p0, data, None, st, start, end)
     jax.block_until_ready(p)
     t_run = time.perf_counter() - t0
     return dict(params=p, loss0=loss0, lossN=float(hist["total"][-1]), compile_s=t_compile,
