@@ -55,8 +55,8 @@ def adam_update(params: AlignParams, grads: AlignParams, state: AdamState, lr, c
     return new, AdamState(m=m, v=v, step=t)
 
 
-# ~1 s per chunk at the bench size (a 300-iteration solve of 24 frames takes ~1.5 min unloaded)
-ADAM_CHUNK = 25
+# a Ctrl-C took 1.5-2 min to act during a 300-iteration CPU solve (issue 21's run): 3-4 s per chunk of 10
+ADAM_CHUNK = 10
 
 
 def _loop(params, data, cfg, frozen, state, start, end, n_steps):
@@ -81,7 +81,7 @@ _loop_jit = jax.jit(_loop, static_argnames=("cfg", "n_steps"))
 
 def chunk_size(n_steps: int, max_chunk: int = ADAM_CHUNK) -> int:
     """The chunk length for ``n_steps`` iterations: ceil(n / ceil(n / max_chunk)), so that the padding of the
-    last chunk is below the number of chunks (300 -> 12 x 25, 299 -> 12 x 25 with one masked step)."""
+    last chunk is below the number of chunks (300 -> 30 x 10, 299 -> 30 x 10 with one masked step)."""
     n_chunks = max(1, -(-n_steps // max_chunk))
     return max(1, -(-n_steps // n_chunks))
 
