@@ -84,26 +84,27 @@ def test_50_steps_track_official_curve():
 
 
 def test_chunked_loop_equals_one_scan():
-    """11 parity-schedule iterations (flow term on from iteration 6, inside the second chunk) as chunks of 4
-    (`chunk_size(11, 5)`; the last one padded with a masked step) give exactly the one-scan iterates, state
-    and history; the hook sees each chunk."""
+    """11 parity-schedule iterations (flow term on from iteration 5, inside the first chunk) as the default
+    chunks (`chunk_size(11)` = 6: the second one padded with a masked step) give exactly the one-scan iterates,
+    state and history; the hook sees each chunk."""
     from lm_synth import problem
 
+    from monst3r_jax.align.adam import chunk_size
     from monst3r_jax.align.mst import mst_init
     from monst3r_jax.align.progress import reporting
 
     pairs, _, _ = problem(frames=(0, 3, 6), stride=24)
-    cfg = AlignConfig(niter=11, flow_loss_start_epoch=0.5)
-    assert cfg.flow_start_iter == 6
+    cfg = AlignConfig(niter=11, flow_loss_start_epoch=0.4)
+    assert cfg.flow_start_iter == 5 and chunk_size(11) == 6
     data = make_align_data(pairs, cfg)
     p0 = mst_init(pairs, cfg, parity=True).params
     p1, s1, h1 = adam_solve(p0, data, cfg, max_chunk=11)
     events = []
     with reporting(lambda event, **f: events.append((event, f["iteration"]))):
-        p2, s2, h2 = adam_solve(p0, data, cfg, max_chunk=5)
-    assert events == [("iteration", 4), ("iteration", 8), ("iteration", 11)]
+        p2, s2, h2 = adam_solve(p0, data, cfg)
+    assert events == [("iteration", 6), ("iteration", 11)]
     for a, b in zip(jax.tree.leaves((p1, s1, h1)), jax.tree.leaves((p2, s2, h2))):
         np.testing.assert_array_equal(a, b)
     assert h2["total"].shape == (11,) and int(s2.step) == 11
     used = np.asarray(h2["flow_used"])
-    assert np.all(used[:6] == 0) and np.all(used[6:] > 0)  # the switch-on inside a chunk
+    assert np.all(used[:5] == 0) and np.all(used[5:] > 0)  # the switch-on inside a chunk

@@ -46,21 +46,22 @@ def test_given_backend_flow_time_and_stage_events(monkeypatch):
 
 
 def test_driver_reports_stages_in_order():
-    """global_align (parity Adam, 6 iterations, given masks and flows) with a capturing hook: every stage's start
-    and end in order, an iteration event per Adam chunk and the solve's count and objective."""
+    """global_align (parity Adam, 11 iterations, given masks and flows) with a capturing hook: every stage's
+    start and end in order, an iteration event per Adam chunk and the solve's count and objective."""
     from monst3r_jax.align.api import global_align
 
     pairs, _, _ = problem(frames=(0, 3, 6), stride=24)
     events = []
     with reporting(lambda event, **f: events.append((event, f))):
-        res = global_align(pairs, AlignConfig(niter=6), solver="adam", parity=True, progress=False)
+        res = global_align(pairs, AlignConfig(niter=11, flow_loss_start_epoch=0.4), solver="adam", parity=True,
+                           progress=False)
     stages = [(f["name"], f["state"]) for e, f in events if e == "stage"]
     assert stages == [("init", "start"), ("init", "end"), ("solve", "start"), ("solve", "end"),
                       ("clean", "start"), ("clean", "end")]
     assert set(res.timings) == {"init", "solve", "clean"}
     solve = [f for e, f in events if e == "solve"]
-    assert len(solve) == 1 and solve[0]["iterations"] == 6 and solve[0]["solver"] == "adam"
+    assert len(solve) == 1 and solve[0]["iterations"] == 11 and solve[0]["solver"] == "adam"
     assert np.isfinite(solve[0]["objective"])
-    assert [f["iteration"] for e, f in events if e == "iteration"] == [6]
+    assert [f["iteration"] for e, f in events if e == "iteration"] == [6, 11]
     order = [f.get("name", e) if e == "stage" else e for e, f in events]
-    assert order[2:6] == ["solve", "iteration", "solve", "solve"]  # stage start, chunk, solve result, stage end
+    assert order[2:7] == ["solve", "iteration", "iteration", "solve", "solve"]  # start, chunks, result, end
