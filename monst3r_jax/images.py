@@ -41,22 +41,23 @@ class Frames:
         return (self.images.astype(np.float32) / 255.0 - 0.5) / 0.5
 
 
-def _resize_long_side(img: PIL.Image.Image, long_edge: int) -> PIL.Image.Image:
+def _resize_long_side(img: PIL.Image.Image, long_edge: int, resample=None) -> PIL.Image.Image:
     s = max(img.size)
-    interp = PIL.Image.LANCZOS if s > long_edge else PIL.Image.BICUBIC
+    interp = resample if resample is not None else PIL.Image.LANCZOS if s > long_edge else PIL.Image.BICUBIC
     new = tuple(int(round(x * long_edge / s)) for x in img.size)
     return img.resize(new, interp)
 
 
-def crop_image(img: PIL.Image.Image, size: int = 512, square_ok: bool = False) -> PIL.Image.Image:
-    """Official `crop_img(..., crop=True)`: resize then centre-crop to multiples of 16."""
+def crop_image(img: PIL.Image.Image, size: int = 512, square_ok: bool = False, resample=None) -> PIL.Image.Image:
+    """Official `crop_img(..., crop=True)`: resize then centre-crop to multiples of 16 (``resample``: a PIL
+    filter instead of LANCZOS / BICUBIC, e.g. NEAREST for masks)."""
     w1, h1 = img.size
     if min(w1, h1) < MIN_SIDE:
         raise InputError(f"image of {w1}x{h1} px is smaller than {MIN_SIDE} px on a side")
     if size == 224:
-        img = _resize_long_side(img, round(size * max(w1 / h1, h1 / w1)))
+        img = _resize_long_side(img, round(size * max(w1 / h1, h1 / w1)), resample)
     else:
-        img = _resize_long_side(img, size)
+        img = _resize_long_side(img, size, resample)
     w, h = img.size
     cx, cy = w // 2, h // 2
     if size == 224:

@@ -49,6 +49,9 @@ def add_parser(sub):
                    help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
                         "as the official demo does (off without it)")
     p.add_argument("--sam2-config", default="sam2.1_hiera_l", help="SAM2 config: variant name or yaml path")
+    p.add_argument("--masks", default=None,
+                   help="folder of dynamic masks, one .png / .npy per frame in name order (non-zero = dynamic), "
+                        "resized (nearest) to the pairs' size: replace the computed masks (official --use_gt_mask)")
     p.add_argument("--overwrite", action="store_true", help="replace --output if it is an earlier output folder")
     add_feedback_flags(p)
     return p
@@ -73,12 +76,27 @@ def _check(args) -> None:
         raise UserError("--sam2-weights is not available with --window-wise / --prev-output")
     if args.sam2_weights is not None and not pathlib.Path(args.sam2_weights).exists():
         raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
+    if args.masks is not None and not pathlib.Path(args.masks).is_dir():
+        raise UserError(f"--masks {args.masks}: no such folder")
     if not pathlib.Path(args.pairs).is_file():
         raise UserError(f"--pairs {args.pairs}: no such file")
     if args.prev_output is not None and not (pathlib.Path(args.prev_output) / "pred_traj.txt").is_file():
         raise UserError(f"--prev-output {args.prev_output} is not an output folder (no pred_traj.txt)")
     check_output_folder(args.output, args.overwrite,
                         inputs=[("pairs file", args.pairs), ("--prev-output", args.prev_output)])
+
+
+def _user_masks(args, pairs):
+    """(N, H, W) bool masks of ``--masks`` at the pairs' size, or None."""
+    if args.masks is None:
+        return None
+    from monst3r_jax.cli import UserError
+    from monst3r_jax.io.mask_files import read_mask_folder
+
+    try:
+        return read_mask_folder(args.masks, pairs.n_frames, pairs.hw)
+    except ValueError as e:
+        raise UserError(str(e)) from None
 
 
 def run(args) -> int:
@@ -98,6 +116,7 @@ def run(args) -> int:
     check_flow_arguments(args)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     pairs = load_pairs(args.pairs)
+    masks = _user_masks(args, pairs)
     flow_backend, flow = flow_for_pairs(args, pairs.flow_ij is not None, args.flow_loss_weight > 0)
     con.start("align", {"frames": pairs.n_frames, "size": "x".join(map(str, pairs.hw)), "pairs": pairs.n_edges,
                         "solver": args.solver or ("adam" if args.parity else "lm"), "flow": flow})
@@ -115,7 +134,8 @@ def run(args) -> int:
 
         k = window_overlap(cfg.window_size, cfg.window_overlap_ratio)
         preset = Preset.from_reconstruction(read_output_folder(args.prev_output), k, source=str(args.prev_output))
-    res = global_align(pairs, cfg, parity=args.parity, preset=preset, mask_refiner=refiner, flow_backend=flow_backend)
+    res = global_align(pairs, cfg, parity=args.parity, preset=preset, mask_refiner=refiner, flow_backend=flow_backend,
+                       dynamic_masks=masks)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
     rec = res.to_reconstruction(images, {"pairs": n_edges, "flow": flow}, dynamic_masks=output_masks(res, args.parity))

@@ -46,6 +46,10 @@ def add_parser(sub):
                    help="SAM2.1 checkpoint (.pt as released, or an orbax folder): refine the self dynamic masks "
                         "as the official demo does (off without it)")
     p.add_argument("--sam2-config", default="sam2.1_hiera_l", help="SAM2 config: variant name or yaml path")
+    p.add_argument("--masks", default=None,
+                   help="folder of dynamic masks, one .png / .npy per frame in name order (non-zero = dynamic), at "
+                        "the original frame size or the working size: replace the computed masks (official "
+                        "--use_gt_mask)")
     p.add_argument("--overwrite", action="store_true", help="replace --output if it is an earlier output folder")
     add_feedback_flags(p)
     return p
@@ -85,6 +89,10 @@ def _check(args):
     check_scene_graph(args.scene_graph)
     if args.sam2_weights is not None and not pathlib.Path(args.sam2_weights).exists():
         raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
+    if args.masks is not None and not pathlib.Path(args.masks).is_dir():
+        raise UserError(f"--masks {args.masks}: no such folder")
+    if args.masks is not None and args.mode == "feedforward":
+        raise UserError("--masks needs --mode optimize (the feed-forward mode has no alignment)")
     check_output_folder(args.output, args.overwrite, inputs=[("input", args.input), ("weights", args.weights)])
     if args.save_pairs is not None:
         sp, out = pathlib.Path(args.save_pairs).resolve(), pathlib.Path(args.output).resolve()
@@ -117,8 +125,17 @@ def run(args) -> int:
                          parity=args.parity, align=AlignConfig(niter=args.niter), progress=con.progress,
                          flow=args.flow, flow_weights=args.flow_weights)
     frames = load_frames(args.input, size=cfg.size, fps=cfg.fps, num_frames=cfg.num_frames)
-    t_load = time.perf_counter() - t0
     n, h, w = frames.images.shape[:3]
+    masks = None
+    if args.masks is not None:
+        from monst3r_jax.cli import UserError
+        from monst3r_jax.io.mask_files import read_mask_folder
+
+        try:
+            masks = read_mask_folder(args.masks, n, (h, w), frames.original_sizes, cfg.size)
+        except ValueError as e:
+            raise UserError(str(e)) from None
+    t_load = time.perf_counter() - t0
     graph = "oneref_mid" if cfg.mode == "feedforward" else _graph(cfg, n)
     n_pairs = len(make_pairs(n, graph, symmetrize=cfg.mode != "feedforward"))
     import jax
@@ -131,7 +148,8 @@ def run(args) -> int:
 
     model, params = load_model(args.weights)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
-    rec = reconstruct(frames, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner)
+    rec = reconstruct(frames, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner,
+                      dynamic_masks=masks)
     rec.meta["time load (s)"] = f"{t_load:.2f}"  # the frames were loaded here, before the weights
     write_result(args, con, rec, {"input": str(pathlib.Path(args.input).resolve()), "weights": args.weights,
                                   "command": command_line(), "date": now(), "graph": graph},

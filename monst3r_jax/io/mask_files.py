@@ -1,0 +1,73 @@
+"""User / ground-truth dynamic masks from a folder (the official ``--use_gt_mask``): one file per frame.
+
+Files: ``.png`` (any non-zero pixel = dynamic) or ``.npy`` (2-D, non-zero = dynamic), taken in name order; their
+count must equal the frames. A mask already at the working resolution (H, W) is used as is; one at a frame's
+original size goes through the frames' own resize + centre crop (``images.crop_image``) with nearest
+sampling; any other size is resized (nearest) straight to (H, W).
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+MASK_EXTS = (".png", ".npy")
+
+
+def _read_one(path: pathlib.Path, flag: str) -> np.ndarray:
+    """(h, w) bool."""
+    try:
+        if path.suffix.lower() == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        else:
+            import PIL.Image
+
+            with PIL.Image.open(path) as im:
+                arr = np.asarray(im)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is one line naming it
+        raise ValueError(f"{flag}: cannot read {path}: {e}") from None
+    if arr.ndim == 3 and arr.shape[-1] in (3, 4) and path.suffix.lower() == ".png":  # RGB(A): any channel set
+        arr = arr.any(-1)
+    if arr.ndim != 2:
+        raise ValueError(f"{flag}: {path} must be a 2-D mask, got shape {arr.shape}")
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        raise ValueError(f"{flag}: {path} contains non-finite values")
+    return arr != 0
+
+
+def _to_working(m: np.ndarray, hw: tuple[int, int], original, size: int | None) -> np.ndarray:
+    import PIL.Image
+
+    h, w = hw
+    if m.shape == (h, w):
+        return m
+    im = PIL.Image.fromarray(m.astype(np.uint8) * 255)
+    if original is not None and size is not None and (m.shape[1], m.shape[0]) == tuple(original):
+        from monst3r_jax.images import crop_image
+
+        im = crop_image(im, size, square_ok=False, resample=PIL.Image.NEAREST)
+        if im.size == (w, h):
+            return np.asarray(im) > 127
+    return np.asarray(im.resize((w, h), PIL.Image.NEAREST)) > 127
+
+
+def read_mask_folder(folder, n_frames: int, hw: tuple[int, int], original_sizes=None, size: int | None = None,
+                     flag: str = "--masks") -> np.ndarray:
+    """(N, H, W) bool dynamic masks (True = dynamic) at the working resolution ``hw``.
+
+    ``original_sizes``: the frames' (width, height) before resizing, with ``size`` (512 / 224) the frames'
+    resize rule; a mask of that size is cropped exactly as its frame was. Raises ValueError (one line, naming
+    ``flag``) on a missing folder, a wrong count or an unreadable file.
+    """
+    d = pathlib.Path(folder)
+    if not d.is_dir():
+        raise ValueError(f"{flag} {folder}: no such folder")
+    files = sorted((p for p in d.iterdir() if p.suffix.lower() in MASK_EXTS), key=lambda p: p.name)
+    if len(files) != n_frames:
+        raise ValueError(f"{flag} {folder}: {len(files)} mask files ({', '.join(MASK_EXTS)}) for {n_frames} frames")
+    out = np.empty((n_frames, *hw), bool)
+    for i, p in enumerate(files):
+        orig = original_sizes[i] if original_sizes is not None else None
+        out[i] = _to_working(_read_one(p, flag), hw, orig, size)
+    return out
