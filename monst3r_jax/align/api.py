@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.known import check_known, preset_known
 from monst3r_jax.align.mst import mst_init
 from monst3r_jax.align.objective import make_align_data
 from monst3r_jax.align.pairs_io import PairsData
@@ -39,7 +40,8 @@ from monst3r_jax.align.stages import (
 from monst3r_jax.utils import release_memory
 
 
-def _update_and_resolve(sol, solver, pairs, data, cfg, kcfg, init_masks, resolve_masks, progress, timings):
+def _update_and_resolve(sol, solver, pairs, data, cfg, kcfg, init_masks, resolve_masks, progress, timings,
+                        hold=None):
     """The global mask update and (``resolve_masks``) the re-solve from ``sol`` with the new static mask."""
     # the solver's programs stay loaded for the re-solve (reloading the LM step took 0.6 s): with the
     # confidences shared instead of copied as logs (AlignData) the mask update's programs fit beside them
@@ -52,14 +54,15 @@ def _update_and_resolve(sol, solver, pairs, data, cfg, kcfg, init_masks, resolve
         release_memory()
         with stage(timings, "resolve"):
             data = data._replace(static=jnp.asarray(~masks))  # only the static mask changes
-            sols.append(run_solver(solver, sol.params, Problem(data, kcfg), None, progress))
+            sols.append(run_solver(solver, sol.params, Problem(data, kcfg), hold, progress))
     return masks, data, sols
 
 
 def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=None, parity: bool = False,
                  dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,
                  progress: bool = True, clean: bool = True, update_masks: bool = True, resolve_masks: bool = True,
-                 preset: Preset | None = None, mask_refiner=None) -> AlignResult:
+                 preset: Preset | None = None, mask_refiner=None, known_focal=None,
+                 known_c2w: np.ndarray | None = None) -> AlignResult:
     """Run the whole global alignment on saved or freshly computed pairwise predictions.
 
     ``solver``: a solver object (`LMSolver`, `AdamSolver`, ...), a name ('lm', 'adam'), or None for
@@ -75,8 +78,19 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
     ``mask_refiner(images (N, H, W, 3) uint8, masks (N, H, W) bool) -> (refined, sam2_only)`` on the self masks
     when they are computed here (the official ``refine_motion_mask_w_sam2``, PIPELINE §5.6 step 5); the solve
     uses ``refined`` and the result keeps ``sam2_only`` as ``sam2_masks``.
+
+    Known inputs (`align.known`), preset and held exactly by every solver: ``known_focal`` (a scalar or (N,)
+    pixels at the pairs' resolution; the mean when the focal is shared), ``known_c2w`` (N, 4, 4) camera-to-world
+    poses (then ``norm_pw_scale`` is turned off: the held poses fix the scale).
     """
     cfg = config or AlignConfig()
+    known = known_focal is not None or known_c2w is not None
+    if known:
+        known_focal, known_c2w = check_known(pairs.n_frames, known_focal, known_c2w)
+        if cfg.window_wise or preset is not None:
+            raise ValueError("known focal / poses are not available in the window-wise mode")
+        if known_c2w is not None:
+            cfg = cfg.replace(norm_pw_scale=False)
     solver = resolve_solver(solver if solver is not None else cfg.solver, parity, lm_iters)
     kcfg = cfg.replace(solver=None)  # what the kernels see: the solver is not part of their programs
     if (cfg.window_wise or preset is not None) and mask_refiner is not None:
@@ -97,14 +111,17 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
         release(cfg)
     with stage(timings, "init"):
         params0 = mst_init(pairs, kcfg, parity=parity).params
+        hold = None
+        if known:
+            params0, hold = preset_known(params0, known_focal, known_c2w, kcfg.norm_pw_scale)
     release(cfg)
     with stage(timings, "solve"):
         data = make_align_data(pairs, kcfg, dynamic_masks=dynamic_masks)
-        sols = [run_solver(solver, params0, Problem(data, kcfg), None, progress)]
+        sols = [run_solver(solver, params0, Problem(data, kcfg), hold, progress)]
     init_masks = dynamic_masks
     if self_masks and update_masks and not parity:
         dynamic_masks, data, more = _update_and_resolve(sols[-1], solver, pairs, data, cfg, kcfg, init_masks,
-                                                        resolve_masks, progress, timings)
+                                                        resolve_masks, progress, timings, hold)
         sols += more
     release(cfg)  # the solver's programs are not needed for the outputs
     params = sols[-1].params

@@ -1,14 +1,17 @@
-"""The inputs users have, through `global_align`: given dynamic masks reach the flow term."""
+"""The inputs users have, through `global_align`: given dynamic masks reach the flow term; a known focal and
+known poses are held exactly (LM and Adam); bad known values fail in one line."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from monst3r_jax.align.api import global_align
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.params import FOCAL_BREAK, encode_rigid
 
 pytest.importorskip("lm_synth")
 from lm_synth import problem  # noqa: E402
@@ -40,3 +43,49 @@ def test_user_masks_replace_the_computed_ones_and_reach_the_flow_term(synth):
     np.testing.assert_array_equal(r1.init_dynamic_masks, right)
     # the corrupted flow costs ~20 px per static pixel; masked out, only the exact half is left (>10x margin)
     assert r1.losses["flow_used"] < 0.1 * r0.losses["flow_used"], (r0.losses, r1.losses)
+
+
+@pytest.fixture(scope="module")
+def exact():
+    return problem()
+
+
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_known_focal_and_poses_are_held_exactly(exact, solver):
+    pairs, _, gt = exact
+    n = pairs.n_frames
+    f = 1.1 * gt["f"]  # a focal the predictions do not agree with: a free focal would move
+    c2w = gt["c2w"].copy()
+    c2w[:, :3, 3] *= 3.0  # metric poses at another scale than the network's
+    cfg = AlignConfig(niter=4, flow_loss_weight=0.0)
+    kw = dict(solver=solver, lm_iters=3, progress=False, clean=False, update_masks=False)
+    res = global_align(pairs, cfg, known_focal=f, known_c2w=c2w, **kw)
+    want_f = FOCAL_BREAK * jnp.log(jnp.mean(jnp.full((n,), f, jnp.float32), keepdims=True))
+    want_p = encode_rigid(c2w)
+    for sol in res.history.solutions:  # bitwise: the held coordinates never move
+        np.testing.assert_array_equal(np.asarray(sol.params.focals), np.asarray(want_f))
+        np.testing.assert_array_equal(np.asarray(sol.params.poses), np.asarray(want_p))
+    # decoded: float32 encoding round trip only (quaternion + signed_log1p of t ~ 3 m: ~1e-6 relative)
+    np.testing.assert_allclose(res.focals, f, rtol=2e-6)
+    np.testing.assert_allclose(res.c2w, c2w, atol=1e-5)
+    assert np.isfinite(res.losses["total"])
+
+
+def test_known_focal_alone_leaves_the_poses_free(exact):
+    pairs, _, gt = exact
+    res = global_align(pairs, AlignConfig(flow_loss_weight=0.0), solver="lm", lm_iters=3, known_focal=0.9 * gt["f"],
+                       progress=False, clean=False, update_masks=False)
+    np.testing.assert_allclose(res.focals, 0.9 * gt["f"], rtol=2e-6)
+    assert not np.allclose(res.c2w, res.init_c2w)  # the poses moved
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(known_focal=-3.0), "known focal must be finite and > 0"),
+    (dict(known_focal=[1.0, 2.0]), "known focal: 1 or 4 values expected, got 2"),
+    (dict(known_c2w=np.eye(4)[None].repeat(3, 0)), "known poses: (4, 4, 4) expected"),
+    (dict(known_c2w=np.full((4, 4, 4), np.nan)), "known poses contain non-finite values"),
+])
+def test_bad_known_values_fail_before_any_work(exact, kw, msg):
+    with pytest.raises(ValueError) as e:
+        global_align(exact[0], AlignConfig(), progress=False, **kw)
+    assert msg in str(e.value)
