@@ -159,9 +159,11 @@ def _flow_meta(pairs: PairsData, cfg: PipelineConfig) -> str:
 
 
 def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfig(),
-                           mask_refiner=None, flow_backend=None, dynamic_masks=None) -> Reconstruction:
+                           mask_refiner=None, flow_backend=None, dynamic_masks=None, known_focal=None,
+                           known_c2w=None) -> Reconstruction:
     """``mask_refiner``: see ``align.api.global_align`` (SAM2 refinement of the self masks; None: off).
-    ``dynamic_masks``: (N, H, W) bool user / ground-truth masks replacing the computed ones (``global_align``).
+    ``dynamic_masks``: (N, H, W) bool user / ground-truth masks replacing the computed ones; ``known_focal``
+    (pixels at the pairs' size) / ``known_c2w`` (N, 4, 4): known values held fixed (``global_align``).
     ``flow_backend``: a loaded backend for ``cfg.flow`` (default: built here from ``cfg.flow`` /
     ``cfg.flow_weights``; None = DIS)."""
     from monst3r_jax.align.api import global_align
@@ -173,16 +175,18 @@ def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfi
         flow_backend = make_flow_backend(cfg.flow, cfg.flow_weights, progress=cfg.progress)
     res = global_align(pairs, cfg.align, solver=cfg.solver, parity=cfg.parity, lm_iters=cfg.lm_iters,
                        progress=cfg.progress, mask_refiner=mask_refiner, flow_backend=flow_backend,
-                       dynamic_masks=dynamic_masks)
+                       dynamic_masks=dynamic_masks, known_focal=known_focal, known_c2w=known_c2w)
     return res.to_reconstruction(pairs.images, {"flow": flow}, dynamic_masks=output_masks(res, cfg.parity))
 
 
 def reconstruct(frames_or_path, model, params, config: PipelineConfig = PipelineConfig(),
-                save_pairs=None, mask_refiner=None, dynamic_masks=None) -> Reconstruction:
+                save_pairs=None, mask_refiner=None, dynamic_masks=None, known_focal=None,
+                known_c2w=None) -> Reconstruction:
     """Video file / image folder / (N,H,W,3) uint8 frames -> `Reconstruction` (see module docstring).
     ``mask_refiner``: SAM2 refinement of the dynamic masks (``monst3r_jax.sam2.refiner``; None: off).
     ``dynamic_masks``: (N, H, W) bool masks at the working resolution replacing the computed ones
-    (``io.mask_files.read_mask_folder`` reads a folder of them)."""
+    (``io.mask_files.read_mask_folder`` reads a folder of them); ``known_focal`` (pixels at the working size)
+    and ``known_c2w`` (N, 4, 4): known intrinsics / poses held fixed (``align.api.global_align``)."""
     times: dict[str, float] = {}
     t = time.perf_counter()
     frames = _as_frames(frames_or_path, config)
@@ -213,7 +217,7 @@ def reconstruct(frames_or_path, model, params, config: PipelineConfig = Pipeline
         rec = _feedforward_reconstruction(pairs, ref=n // 2)
     else:
         rec = reconstruct_from_pairs(pairs, config, mask_refiner, flow_backend=flow_backend,
-                                     dynamic_masks=dynamic_masks)
+                                     dynamic_masks=dynamic_masks, known_focal=known_focal, known_c2w=known_c2w)
     times["geometry"] = time.perf_counter() - t
     rec.meta = {"frames": n, "pairs": len(edges), "mode": config.mode,
                 **{f"time {k} (s)": f"{v:.2f}" for k, v in times.items()}, **rec.meta,

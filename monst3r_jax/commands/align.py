@@ -13,6 +13,7 @@ from monst3r_jax.commands.common import (
     ratio,
 )
 from monst3r_jax.commands.flow_args import add_flow_arguments, check_flow_arguments, flow_for_pairs
+from monst3r_jax.commands.known_args import add_known_arguments, check_known_arguments, read_known
 
 
 def add_parser(sub):
@@ -52,6 +53,7 @@ def add_parser(sub):
     p.add_argument("--masks", default=None,
                    help="folder of dynamic masks, one .png / .npy per frame in name order (non-zero = dynamic), "
                         "resized (nearest) to the pairs' size: replace the computed masks (official --use_gt_mask)")
+    add_known_arguments(p, "the pairs' working size")
     p.add_argument("--overwrite", action="store_true", help="replace --output if it is an earlier output folder")
     add_feedback_flags(p)
     return p
@@ -78,6 +80,10 @@ def _check(args) -> None:
         raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
     if args.masks is not None and not pathlib.Path(args.masks).is_dir():
         raise UserError(f"--masks {args.masks}: no such folder")
+    if (args.focal is not None or args.intrinsics is not None or args.poses is not None) and (
+            args.window_wise or args.prev_output is not None):
+        raise UserError("--focal / --intrinsics / --poses are not available with --window-wise / --prev-output")
+    check_known_arguments(args)
     if not pathlib.Path(args.pairs).is_file():
         raise UserError(f"--pairs {args.pairs}: no such file")
     if args.prev_output is not None and not (pathlib.Path(args.prev_output) / "pred_traj.txt").is_file():
@@ -117,6 +123,7 @@ def run(args) -> int:
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     pairs = load_pairs(args.pairs)
     masks = _user_masks(args, pairs)
+    focal, c2w = read_known(args, pairs.n_frames)
     flow_backend, flow = flow_for_pairs(args, pairs.flow_ij is not None, args.flow_loss_weight > 0)
     con.start("align", {"frames": pairs.n_frames, "size": "x".join(map(str, pairs.hw)), "pairs": pairs.n_edges,
                         "solver": args.solver or ("adam" if args.parity else "lm"), "flow": flow})
@@ -135,7 +142,7 @@ def run(args) -> int:
         k = window_overlap(cfg.window_size, cfg.window_overlap_ratio)
         preset = Preset.from_reconstruction(read_output_folder(args.prev_output), k, source=str(args.prev_output))
     res = global_align(pairs, cfg, parity=args.parity, preset=preset, mask_refiner=refiner, flow_backend=flow_backend,
-                       dynamic_masks=masks)
+                       dynamic_masks=masks, known_focal=focal, known_c2w=c2w)
     images, n_frames, n_edges = pairs.images, pairs.n_frames, pairs.n_edges
     del pairs  # the point maps and confidences (0.22 GB on room_orbit) are not needed for writing the folder
     rec = res.to_reconstruction(images, {"pairs": n_edges, "flow": flow}, dynamic_masks=output_masks(res, args.parity))

@@ -10,6 +10,7 @@ import time
 
 from monst3r_jax.commands.common import add_feedback_flags, nonneg_int, positive_float, positive_int
 from monst3r_jax.commands.flow_args import add_flow_arguments, check_flow_arguments
+from monst3r_jax.commands.known_args import add_known_arguments, check_known_arguments, frame_focal_scale, read_known
 
 WEIGHT_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
 
@@ -50,6 +51,7 @@ def add_parser(sub):
                    help="folder of dynamic masks, one .png / .npy per frame in name order (non-zero = dynamic), at "
                         "the original frame size or the working size: replace the computed masks (official "
                         "--use_gt_mask)")
+    add_known_arguments(p, "the original frame size (scaled here to the network's working size)")
     p.add_argument("--overwrite", action="store_true", help="replace --output if it is an earlier output folder")
     add_feedback_flags(p)
     return p
@@ -91,8 +93,11 @@ def _check(args):
         raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
     if args.masks is not None and not pathlib.Path(args.masks).is_dir():
         raise UserError(f"--masks {args.masks}: no such folder")
-    if args.masks is not None and args.mode == "feedforward":
-        raise UserError("--masks needs --mode optimize (the feed-forward mode has no alignment)")
+    known = [f for f, v in (("--masks", args.masks), ("--focal", args.focal), ("--intrinsics", args.intrinsics),
+                            ("--poses", args.poses)) if v is not None]
+    if known and args.mode == "feedforward":
+        raise UserError(f"{known[0]} needs --mode optimize (the feed-forward mode has no alignment)")
+    check_known_arguments(args)
     check_output_folder(args.output, args.overwrite, inputs=[("input", args.input), ("weights", args.weights)])
     if args.save_pairs is not None:
         sp, out = pathlib.Path(args.save_pairs).resolve(), pathlib.Path(args.output).resolve()
@@ -135,6 +140,7 @@ def run(args) -> int:
             masks = read_mask_folder(args.masks, n, (h, w), frames.original_sizes, cfg.size)
         except ValueError as e:
             raise UserError(str(e)) from None
+    focal, c2w = read_known(args, n, frame_focal_scale(frames.original_sizes[0], cfg.size))
     t_load = time.perf_counter() - t0
     graph = "oneref_mid" if cfg.mode == "feedforward" else _graph(cfg, n)
     n_pairs = len(make_pairs(n, graph, symmetrize=cfg.mode != "feedforward"))
@@ -149,7 +155,7 @@ def run(args) -> int:
     model, params = load_model(args.weights)
     refiner = refiner_or_none(args.sam2_weights, args.sam2_config)
     rec = reconstruct(frames, model, params, cfg, save_pairs=args.save_pairs, mask_refiner=refiner,
-                      dynamic_masks=masks)
+                      dynamic_masks=masks, known_focal=focal, known_c2w=c2w)
     rec.meta["time load (s)"] = f"{t_load:.2f}"  # the frames were loaded here, before the weights
     write_result(args, con, rec, {"input": str(pathlib.Path(args.input).resolve()), "weights": args.weights,
                                   "command": command_line(), "date": now(), "graph": graph},

@@ -11,6 +11,9 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
+import PIL.Image
+
+from monst3r_jax.images import crop_image
 
 MASK_EXTS = (".png", ".npy")
 
@@ -21,8 +24,6 @@ def _read_one(path: pathlib.Path, flag: str) -> np.ndarray:
         if path.suffix.lower() == ".npy":
             arr = np.load(path, allow_pickle=False)
         else:
-            import PIL.Image
-
             with PIL.Image.open(path) as im:
                 arr = np.asarray(im)
     except Exception as e:  # noqa: BLE001 - any unreadable file is one line naming it
@@ -37,15 +38,11 @@ def _read_one(path: pathlib.Path, flag: str) -> np.ndarray:
 
 
 def _to_working(m: np.ndarray, hw: tuple[int, int], original, size: int | None) -> np.ndarray:
-    import PIL.Image
-
     h, w = hw
     if m.shape == (h, w):
         return m
     im = PIL.Image.fromarray(m.astype(np.uint8) * 255)
     if original is not None and size is not None and (m.shape[1], m.shape[0]) == tuple(original):
-        from monst3r_jax.images import crop_image
-
         im = crop_image(im, size, square_ok=False, resample=PIL.Image.NEAREST)
         if im.size == (w, h):
             return np.asarray(im) > 127
