@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import numpy as np
 
@@ -169,6 +170,9 @@ def reconstruct_from_pairs(pairs: PairsData, cfg: PipelineConfig = PipelineConfi
     from monst3r_jax.align.api import global_align
 
     if pairs.n_frames == 2:
+        if dynamic_masks is not None or known_focal is not None or known_c2w is not None:
+            warnings.warn("two frames: the pair's own reconstruction is used; the given masks / focal / poses "
+                          "are not applied", RuntimeWarning, stacklevel=2)
         return _pair_viewer_reconstruction(pairs)
     flow = _flow_meta(pairs, cfg)
     if flow_backend is None and pairs.flow_ij is None and cfg.align.flow_loss_weight > 0:

@@ -67,4 +67,6 @@ def read_mask_folder(folder, n_frames: int, hw: tuple[int, int], original_sizes=
     for i, p in enumerate(files):
         orig = original_sizes[i] if original_sizes is not None else None
         out[i] = _to_working(_read_one(p, flag), hw, orig, size)
+    if out.all():  # the flow term would average over no pixel
+        raise ValueError(f"{flag} {folder}: every pixel of every mask is dynamic (nothing static is left)")
     return out

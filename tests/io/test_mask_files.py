@@ -39,15 +39,16 @@ def test_npy_masks_at_working_size_and_other_sizes(tmp_path):
     ("nan", "contains non-finite values"),
     ("3d", "must be a 2-D mask"),
     ("missing", "no such folder"),
+    ("all", "every pixel of every mask is dynamic"),
 ])
 def test_bad_mask_folders_fail_in_one_line(tmp_path, case, msg):
     d = tmp_path / "m"
     d.mkdir()
     arr = {"count": np.zeros((4, 6)), "nan": np.full((4, 6), np.nan), "3d": np.zeros((2, 4, 6)),
-           "missing": np.zeros((4, 6))}[case]
+           "missing": np.zeros((4, 6)), "all": np.ones((4, 6))}[case]
     np.save(d / "0.npy", arr)
     if case != "count":
-        np.save(d / "1.npy", np.zeros((4, 6)))
+        np.save(d / "1.npy", np.ones((4, 6)) if case == "all" else np.zeros((4, 6)))
     with pytest.raises(ValueError) as e:
         read_mask_folder(d if case != "missing" else tmp_path / "nope", 2, (4, 6))
     assert msg.format(d=d) in str(e.value) and "\n" not in str(e.value)
