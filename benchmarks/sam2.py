@@ -51,8 +51,8 @@ def encoder(frames: int, size: int, config: str) -> None:
     import jax
     import jax.numpy as jnp
 
-    from monst3r_jax.sam2.config import sam2_config
     from monst3r_jax.sam2.image_encoder import ImageEncoder
+    from monst3r_jax.sam2.yaml_config import sam2_config
     from monst3r_jax.utils import peak_rss_mb
 
     cfg = sam2_config(config).replace(image_size=size)
@@ -109,8 +109,8 @@ def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", i
     import jax
 
     from monst3r_jax.sam2 import refine_dynamic_masks
-    from monst3r_jax.sam2.config import sam2_config
     from monst3r_jax.sam2.load import abstract_variables, sam2_model
+    from monst3r_jax.sam2.yaml_config import sam2_config
     from monst3r_jax.utils import peak_rss_mb
 
     cfg = sam2_config(config)

@@ -8,38 +8,19 @@ import pathlib
 
 PKG = pathlib.Path(__file__).resolve().parents[1] / "monst3r_jax"
 
-# Cycles that exist today, each as the sorted modules of one strongly connected component.
-ALLOWED_CYCLES = {
-    # removed by the align redesign (window reuses api's stages; api dispatches to window)
-    ("monst3r_jax.align.api", "monst3r_jax.align.window"),
-    # closed by a late import (SAM2Config.from_yaml loads the YAML reader, which builds configs): to be split
-    ("monst3r_jax.sam2.config", "monst3r_jax.sam2.yaml_config"),
-}
+# Allowed cycles, each as the sorted modules of one strongly connected component.
+ALLOWED_CYCLES: set[tuple[str, ...]] = set()  # none: every layer imports one way
 
 # Late imports outside commands/: (importing module, imported module) -> the reason, one line each.
 LATE_ALLOWED = {
-    # align: the solver, the flow backend and the clean-up load only when the configuration asks for them; the
-    # align redesign (branch align) reorders these modules
-    ("monst3r_jax.align.api", "monst3r_jax.align.adam"): "the Adam solver loads only for solver='adam'",
-    ("monst3r_jax.align.api", "monst3r_jax.align.lm"): "the LM solver loads only for solver='lm'",
-    ("monst3r_jax.align.api", "monst3r_jax.align.masks"): "the self-mask programs load only when masks are made",
-    ("monst3r_jax.align.api", "monst3r_jax.align.window"): "removed by the align redesign (api <-> window cycle)",
-    ("monst3r_jax.align.api", "monst3r_jax.cleanup"): "the clean-up loads only with clean_depth",
-    ("monst3r_jax.align.api", "monst3r_jax.flow"): "cv2 (DIS flow) loads only when flows must be computed",
-    ("monst3r_jax.align.api", "monst3r_jax.geometry.motion"): "the motion masks load only when masks are made",
+    # align: the window driver, the flow backend and the clean-up load only when the configuration asks for them
+    ("monst3r_jax.align.api", "monst3r_jax.align.window"): "the window driver loads only for window-wise runs",
     ("monst3r_jax.align.stages", "monst3r_jax.align.masks"): "the self-mask programs load only when masks are made",
     ("monst3r_jax.align.stages", "monst3r_jax.cleanup"): "the clean-up loads only with clean_depth",
     ("monst3r_jax.align.stages", "monst3r_jax.flow"): "cv2 (DIS flow) loads only when flows must be computed",
     ("monst3r_jax.align.stages", "monst3r_jax.geometry.motion"): "the motion masks load only when masks are made",
-    ("monst3r_jax.align.implicit", "monst3r_jax.align.params"): "only the kink diagnostic needs them",
-    ("monst3r_jax.align.implicit", "monst3r_jax.geometry.camera"): "only the kink diagnostic needs them",
     ("monst3r_jax.align.masks", "monst3r_jax.geometry.motion"): "the mask programs load only when masks are made",
     ("monst3r_jax.align.masks", "monst3r_jax.geometry.pair_viewer"): "the PairViewer loads only for self masks",
-    ("monst3r_jax.align.window", "monst3r_jax.align.adam"): "the Adam solver loads only for solver='adam'",
-    ("monst3r_jax.align.window", "monst3r_jax.align.api"): "removed by the align redesign (api <-> window cycle)",
-    ("monst3r_jax.align.window", "monst3r_jax.align.lm"): "the LM solver loads only for solver='lm'",
-    ("monst3r_jax.align.window", "monst3r_jax.cleanup"): "the clean-up loads only with clean_depth",
-    ("monst3r_jax.align.window", "monst3r_jax.outputs"): "removed by the align redesign (align imports no writer)",
     # the CLI: `--help` and argument errors answer without importing JAX
     ("monst3r_jax.cli", "monst3r_jax.jit"): "JAX loads only once a command runs",
     ("monst3r_jax.cli", "monst3r_jax.utils"): "process set-up only once a command runs",
@@ -53,7 +34,6 @@ LATE_ALLOWED = {
     ("monst3r_jax.flow.flow_load", "monst3r_jax.io.hf"): "the Hub client loads only for repo ids",
     ("monst3r_jax.flow.flow_params", "monst3r_jax.flow.raft_v1"): "the RAFT model loads only for its config",
     ("monst3r_jax.flow.flow_params", "monst3r_jax.flow.sea_raft"): "the SEA-RAFT model loads only for its config",
-    ("monst3r_jax.sam2.config", "monst3r_jax.sam2.yaml_config"): "YAML support loads only for a YAML config",
     ("monst3r_jax.sam2.load", "monst3r_jax.sam2.keys_video"): "the video-model keys load only with the weights",
     ("monst3r_jax.sam2.load", "monst3r_jax.sam2.model"): "flax loads only when the model is built",
     ("monst3r_jax.sam2.refiner", "monst3r_jax.sam2"): "the refiner's entry point loads on the first call",
@@ -196,5 +176,5 @@ def test_no_import_cycle_among_modules():
 def test_late_imports_only_in_commands_or_listed():
     _, late = _imports()
     found = {(m, n) for m, ns in late.items() for n in ns if not m.startswith("monst3r_jax.commands.")}
-    # only new ones fail: an entry whose import has gone (e.g. after the align redesign) is harmless until unlisted
     assert found <= set(LATE_ALLOWED), sorted(found - set(LATE_ALLOWED))
+    assert set(LATE_ALLOWED) <= found, sorted(set(LATE_ALLOWED) - found)  # a gone import is unlisted too

@@ -1,4 +1,4 @@
-"""Package layout: size limits in align/, no import cycle in the package, align imports neither outputs nor eval.
+"""Package layout: size limits in align/, align imports neither outputs nor eval (import cycles: test_imports.py).
 
 The import graph is read statically (ast): every ``import`` / ``from ... import`` of a ``monst3r_jax`` module,
 at any depth of the file (late imports count too), resolved to the module it names (a package's
@@ -13,11 +13,6 @@ import pathlib
 PKG = pathlib.Path(__file__).resolve().parents[1] / "monst3r_jax"
 MAX_LINES = 400
 MAX_FUNCTION_LINES = 80
-# known cycles outside align/, allowed until removed: aot <-> jit (the executable-store split, branch `arch`);
-# sam2.config <-> sam2.yaml_config (SAM2 configs, reported to the lead)
-KNOWN_CYCLE_EDGES = {("monst3r_jax.aot", "monst3r_jax.jit"), ("monst3r_jax.jit", "monst3r_jax.aot"),
-                     ("monst3r_jax.sam2.config", "monst3r_jax.sam2.yaml_config"),
-                     ("monst3r_jax.sam2.yaml_config", "monst3r_jax.sam2.config")}
 
 
 def _modules() -> dict[str, pathlib.Path]:
@@ -53,47 +48,6 @@ def _imports(name: str, path: pathlib.Path, mods: dict) -> set[str]:
 def _graph() -> dict[str, set[str]]:
     mods = _modules()
     return {m: _imports(m, p, mods) for m, p in mods.items()}
-
-
-def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """Strongly connected components with more than one module (Tarjan)."""
-    index, low, stack, on, out = {}, {}, [], set(), []
-
-    def visit(v):
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        on.add(v)
-        for w in graph[v]:
-            if w not in index:
-                visit(w)
-                low[v] = min(low[v], low[w])
-            elif w in on:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            comp = []
-            while True:
-                w = stack.pop()
-                on.discard(w)
-                comp.append(w)
-                if w == v:
-                    break
-            if len(comp) > 1:
-                out.append(sorted(comp))
-
-    for v in sorted(graph):
-        if v not in index:
-            visit(v)
-    return out
-
-
-def test_no_import_cycle():
-    graph = _graph()
-    pruned = {m: {t for t in ts if (m, t) not in KNOWN_CYCLE_EDGES} for m, ts in graph.items()}
-    # package __init__ files import their submodules lazily or not at all; a parent package's __init__ is
-    # imported by every submodule, so an edge submodule -> parent __init__ is not an import of a module body
-    for m in pruned:
-        pruned[m] = {t for t in pruned[m] if not m.startswith(t + ".")}
-    assert _cycles(pruned) == []
 
 
 def test_align_imports_neither_outputs_nor_eval():

@@ -11,7 +11,7 @@ import importlib
 
 _EXPORTS = {
     "SAM2Config": "monst3r_jax.sam2.config",
-    "sam2_config": "monst3r_jax.sam2.config",
+    "sam2_config": "monst3r_jax.sam2.yaml_config",
     "load_sam2": "monst3r_jax.sam2.load",
     "save_sam2": "monst3r_jax.sam2.load",
     "refine_dynamic_masks": "monst3r_jax.sam2.refine",

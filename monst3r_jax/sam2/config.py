@@ -1,8 +1,8 @@
-"""SAM2.1 configuration: frozen dataclasses named like the official yaml, variants by name, a yaml reader.
+"""SAM2.1 configuration: frozen dataclasses named like the official yaml, and the named variants.
 
-``sam2_config("sam2.1_hiera_l")`` is the hiera-large model MonST3R refines its masks with;
-``sam2_config("tiny")`` the reduced fixture model (``fixtures/sam2/tiny/config.yaml``); any other string is
-read as the path of an official-style yaml file (only its ``model:`` section). Sizes the official code
+``VARIANTS["sam2.1_hiera_l"]`` is the hiera-large model MonST3R refines its masks with; ``VARIANTS["tiny"]`` the
+reduced fixture model (``fixtures/sam2/tiny/config.yaml``). ``yaml_config.sam2_config`` resolves a name, an
+alias or an official-style yaml path. Sizes the official code
 hard-codes (the SAM heads) and the builder's overrides are fields too, with the values the video predictor
 uses.
 """
@@ -10,12 +10,11 @@ uses.
 from __future__ import annotations
 
 import dataclasses
-import os
 import typing
 from typing import Any
 
 __all__ = ["FuserConfig", "HieraConfig", "MaskDownSamplerConfig", "MemoryAttentionConfig", "MemoryEncoderConfig",
-           "NeckConfig", "RoPEAttentionConfig", "SAM2Config", "SAMHeadsConfig", "sam2_config", "VARIANTS"]
+           "NeckConfig", "RoPEAttentionConfig", "SAM2Config", "SAMHeadsConfig", "VARIANTS"]
 
 
 class _Frozen:
@@ -261,19 +260,3 @@ _TINY = SAM2Config(
     image_size=256)
 
 VARIANTS: dict[str, SAM2Config] = {"sam2.1_hiera_l": SAM2Config(), "tiny": _TINY}
-_ALIASES = {"hiera_l": "sam2.1_hiera_l", "sam2.1_hiera_large": "sam2.1_hiera_l", "large": "sam2.1_hiera_l"}
-
-
-def sam2_config(name_or_path: str | os.PathLike | SAM2Config = "sam2.1_hiera_l") -> SAM2Config:
-    """A named variant ('sam2.1_hiera_l', 'tiny'), a yaml file path, or a SAM2Config (returned validated)."""
-    if isinstance(name_or_path, SAM2Config):
-        return name_or_path.validate()
-    s = os.fspath(name_or_path)
-    key = _ALIASES.get(s, s)
-    if key in VARIANTS:
-        return VARIANTS[key]
-    if s.endswith((".yaml", ".yml")) or os.path.isfile(s):
-        from monst3r_jax.sam2.yaml_config import config_from_yaml
-
-        return config_from_yaml(s)
-    raise ValueError(f"unknown SAM2 config {s!r}: not a variant ({', '.join(sorted(VARIANTS))}) nor a yaml file")

@@ -18,8 +18,9 @@ import numpy as np
 
 from monst3r_jax.atomic import atomic_dir, refuse_non_empty
 from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
-from monst3r_jax.sam2.config import SAM2Config, sam2_config
+from monst3r_jax.sam2.config import SAM2Config
 from monst3r_jax.sam2.keys_encoder import Spec, encoder_spec, to_flax, to_torch
+from monst3r_jax.sam2.yaml_config import sam2_config
 
 __all__ = ["CONFIG_FILE", "CheckpointError", "full_spec", "load_sam2", "sam2_model", "save_sam2",
            "state_dict_to_variables", "variables_to_state_dict"]

@@ -1,4 +1,5 @@
-"""Read an official SAM2 (hydra) model yaml into a ``SAM2Config``.
+"""Read an official SAM2 (hydra) model yaml into a ``SAM2Config``; ``sam2_config`` resolves a variant name, an
+alias or a yaml path.
 
 Only the ``model:`` section is read. Every key there must be one this port understands: an unknown key, a
 ``_target_`` naming another class, or a value the port does not implement (e.g. ``normalize: false``) raises
@@ -13,6 +14,7 @@ import typing
 from typing import Any
 
 from monst3r_jax.sam2.config import (
+    VARIANTS,
     FuserConfig,
     HieraConfig,
     MaskDownSamplerConfig,
@@ -23,7 +25,9 @@ from monst3r_jax.sam2.config import (
     SAM2Config,
 )
 
-__all__ = ["config_from_yaml"]
+__all__ = ["config_from_yaml", "sam2_config"]
+
+_ALIASES = {"hiera_l": "sam2.1_hiera_l", "sam2.1_hiera_large": "sam2.1_hiera_l", "large": "sam2.1_hiera_l"}
 
 # the classes each section must build (the part of `_target_` after the last '.')
 _TARGETS = {
@@ -189,3 +193,16 @@ def config_from_yaml(path: str | os.PathLike) -> SAM2Config:
         return _make(SAM2Config, kw, path).validate()
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
+
+
+def sam2_config(name_or_path: str | os.PathLike | SAM2Config = "sam2.1_hiera_l") -> SAM2Config:
+    """A named variant ('sam2.1_hiera_l', 'tiny'), a yaml file path, or a SAM2Config (returned validated)."""
+    if isinstance(name_or_path, SAM2Config):
+        return name_or_path.validate()
+    s = os.fspath(name_or_path)
+    key = _ALIASES.get(s, s)
+    if key in VARIANTS:
+        return VARIANTS[key]
+    if s.endswith((".yaml", ".yml")) or os.path.isfile(s):
+        return config_from_yaml(s)
+    raise ValueError(f"unknown SAM2 config {s!r}: not a variant ({', '.join(sorted(VARIANTS))}) nor a yaml file")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from monst3r_jax.sam2.config import SAM2Config, sam2_config
-from monst3r_jax.sam2.yaml_config import config_from_yaml
+from monst3r_jax.sam2.config import SAM2Config
+from monst3r_jax.sam2.yaml_config import config_from_yaml, sam2_config
 
 
 def test_tiny_variant_is_the_fixture_yaml(shared):

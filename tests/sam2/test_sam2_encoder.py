@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from monst3r_jax.io.torch_pickle import load_torch_file
-from monst3r_jax.sam2.config import sam2_config
 from monst3r_jax.sam2.image_encoder import ImageEncoder
 from monst3r_jax.sam2.keys_encoder import encoder_spec
 from monst3r_jax.sam2.load import state_dict_to_variables
 from monst3r_jax.sam2.resize import interp_matrix, resize_bicubic, resize_bilinear
+from monst3r_jax.sam2.yaml_config import sam2_config
 
 TOL = 1e-5
 

@@ -13,9 +13,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from pt_writer import write_sam2_pt  # noqa: E402
 
 from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file  # noqa: E402
-from monst3r_jax.sam2.config import sam2_config  # noqa: E402
 from monst3r_jax.sam2.keys_encoder import encoder_spec  # noqa: E402
 from monst3r_jax.sam2.load import state_dict_to_variables, variables_to_state_dict  # noqa: E402
+from monst3r_jax.sam2.yaml_config import sam2_config  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -124,8 +124,8 @@ def test_disk_feature_store_cleans_up_on_error(tiny, tmp_path):
 
 
 def test_frame_plan_odd_even():
-    from monst3r_jax.sam2.config import sam2_config
     from monst3r_jax.sam2.predictor import bank_sizes, frame_plan
+    from monst3r_jax.sam2.yaml_config import sam2_config
 
     n = 20
     prompted = [np.arange(n) % 2 == 1, np.arange(n) % 2 == 0]
@@ -159,8 +159,8 @@ def test_bad_inputs_are_refused(tiny):
 
 
 def test_video_spec_matches_hiera_large_keys():
-    from monst3r_jax.sam2.config import sam2_config
     from monst3r_jax.sam2.keys_video import video_spec
+    from monst3r_jax.sam2.yaml_config import sam2_config
 
     js = json.loads(shared_path("fixtures", "sam2", "sam2.1_hiera_large_params.json").read_text())
     ref = {e["key"]: tuple(e["shape"]) for e in js["keys"] if not e["key"].startswith("image_encoder.")}
@@ -192,8 +192,8 @@ def test_empty_prompt_is_an_absent_object(tiny):
 
 
 def test_unsupported_options_are_refused():
-    from monst3r_jax.sam2.config import sam2_config
     from monst3r_jax.sam2.model import check_supported
+    from monst3r_jax.sam2.yaml_config import sam2_config
 
     cfg = sam2_config("tiny")
     check_supported(cfg)
