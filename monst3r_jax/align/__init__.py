@@ -6,7 +6,7 @@ solver); the building blocks live in the submodules (``params``, ``objective``, 
 
 from __future__ import annotations
 
-import importlib
+from monst3r_jax.lazy import lazy_exports
 
 _EXPORTS = {
     "AlignConfig": "monst3r_jax.align.config",
@@ -28,14 +28,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'monst3r_jax.align' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -17,7 +17,7 @@ Names are imported lazily (the networks pull in flax, DIS pulls in OpenCV).
 
 from __future__ import annotations
 
-import importlib
+from monst3r_jax.lazy import lazy_exports
 
 _EXPORTS = {
     "FlowBackend": "monst3r_jax.flow.base",
@@ -41,14 +41,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'monst3r_jax.flow' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -7,7 +7,7 @@ Public surface (imported lazily): ``SAM2Config``, ``sam2_config``, ``load_sam2``
 
 from __future__ import annotations
 
-import importlib
+from monst3r_jax.lazy import lazy_exports
 
 _EXPORTS = {
     "SAM2Config": "monst3r_jax.sam2.config",
@@ -19,10 +19,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'monst3r_jax.sam2' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)
