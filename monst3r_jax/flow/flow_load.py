@@ -26,13 +26,13 @@ import numpy as np
 
 from monst3r_jax.flow.flow_config import FlowConfig, RaftV1Config, SeaRaftConfig, config_from_dict
 from monst3r_jax.flow.flow_params import (
-    _flatten,
     abstract_variables,
     build_flow_model,
     init_flow_model,
     torch_state_dict,
     variables_from_state_dict,
 )
+from monst3r_jax.io.orbax_tree import restore_checked
 from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
 
 __all__ = ["CheckpointError", "build_flow_model", "init_flow_model", "load_flow_model", "save_flow_model",
@@ -185,34 +185,14 @@ def load_flow_model(source: str | os.PathLike, dtype: str = "float32", config: A
 
 # ----------------------------------------------------------------------------------------------- orbax
 def _load_orbax(folder: Path, dtype: str) -> tuple[Any, dict]:
-    import orbax.checkpoint as ocp
-
     try:
         cfg = config_from_dict(_read_json(folder / CONFIG_FILE)).replace(dtype=dtype)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{folder / CONFIG_FILE}: invalid flow config ({e})") from None
     model = build_flow_model(cfg)
     target = abstract_variables(model)
-    ckptr = ocp.StandardCheckpointer()
-    path = (folder / VARIABLES_DIR).absolute()
-    try:
-        meta = ckptr.metadata(path)
-        saved = getattr(meta, "item_metadata", meta)
-        want = {k: tuple(v.shape) for k, v in _flatten(target).items()}
-        have = {k: tuple(v.shape) for k, v in _flatten(saved).items()}
-        if want != have:
-            bad = sorted(set(want) ^ set(have)) or sorted(k for k in want if want[k] != have[k])
-            k = bad[0]
-            raise CheckpointError(f"{folder}: saved variables do not fit {CONFIG_FILE}: '{'/'.join(k)}' saved "
-                                  f"{have.get(k)}, model needs {want.get(k)}")
-        return model, ckptr.restore(path, target)
-    except CheckpointError:
-        raise
-    except Exception as e:  # orbax/tensorstore raise many types for damaged folders
-        msg = str(e).splitlines()[0] if str(e) else ""
-        raise CheckpointError(f"{folder}: cannot restore orbax variables ({type(e).__name__}: {msg})") from None
-    finally:
-        ckptr.close()
+    return model, restore_checked((folder / VARIABLES_DIR).absolute(), target,
+                                  f"{folder}: saved variables do not fit {CONFIG_FILE}", str(folder), "variables")
 
 
 def save_flow_model(path: str | os.PathLike, model: Any, variables: dict, overwrite: bool = False) -> Path:

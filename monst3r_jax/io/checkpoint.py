@@ -25,6 +25,7 @@ from monst3r_jax.atomic import atomic_dir, refuse_non_empty
 from monst3r_jax.config import ModelConfig
 from monst3r_jax.io import hf
 from monst3r_jax.io.model_kwargs import config_from_checkpoint, parse_constructor_string
+from monst3r_jax.io.orbax_tree import restore_checked
 from monst3r_jax.io.torch_pickle import CheckpointError, PickledNamespace, load_torch_file, release_pages
 
 __all__ = ["CONFIG_FILE", "CheckpointError", "RawCheckpoint", "config_from_checkpoint",
@@ -187,32 +188,8 @@ def _read_config_file(folder: Path) -> dict[str, Any]:
 
 def _restore_orbax(folder: Path, target: Any) -> Any:
     """Params of ``folder/params``; with a ``target`` of ShapeDtypeStructs the saved tree must match it."""
-    import orbax.checkpoint as ocp
-
-    path = (folder / PARAMS_DIR).absolute()
-    ckptr = ocp.StandardCheckpointer()
-    try:
-        if target is None:
-            return ckptr.restore(path)
-        saved = ckptr.metadata(path)
-        saved_tree = getattr(saved, "item_metadata", saved)
-        want = {k: tuple(v.shape) for k, v in _flatten(target).items()}
-        have = {k: tuple(v.shape) for k, v in _flatten(saved_tree).items()}
-        if want != have:
-            missing = sorted(set(want) - set(have))
-            extra = sorted(set(have) - set(want))
-            wrong = sorted(k for k in set(want) & set(have) if want[k] != have[k])
-            detail = (f"missing {missing[:3]}" if missing else f"unexpected {extra[:3]}" if extra
-                      else f"shape of {wrong[0]}: saved {have[wrong[0]]}, model needs {want[wrong[0]]}")
-            raise CheckpointError(f"{folder}: saved params do not fit the model of {CONFIG_FILE} ({detail})")
-        return ckptr.restore(path, target)
-    except CheckpointError:
-        raise
-    except Exception as e:  # orbax/tensorstore raise many types for damaged folders
-        msg = str(e).splitlines()[0] if str(e) else ""
-        raise CheckpointError(f"{folder}: cannot restore orbax params ({type(e).__name__}: {msg})") from None
-    finally:
-        ckptr.close()
+    return restore_checked((folder / PARAMS_DIR).absolute(), target,
+                           f"{folder}: saved params do not fit the model of {CONFIG_FILE}", str(folder), "params")
 
 
 def save_model(path: str | os.PathLike, model: Any, params: Any, overwrite: bool = False) -> Path:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from monst3r_jax.atomic import atomic_dir, refuse_non_empty
+from monst3r_jax.io.orbax_tree import check_tree_shapes, restore_checked
 from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
 from monst3r_jax.sam2.config import SAM2Config
 from monst3r_jax.sam2.keys_encoder import Spec, encoder_spec, to_flax, to_torch
@@ -129,14 +130,7 @@ def abstract_variables(model: Any) -> dict:
 
 
 def _check_against(variables: dict, abstract: dict, source: str) -> None:
-    have = {k: tuple(np.shape(v)) for k, v in _flatten(variables).items()}
-    want = {k: tuple(v.shape) for k, v in _flatten(abstract).items()}
-    if have != want:
-        miss, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
-        bad = sorted(k for k in set(want) & set(have) if want[k] != have[k])
-        what = (f"missing {'/'.join(miss[0])}" if miss else f"unexpected {'/'.join(extra[0])}" if extra
-                else f"{'/'.join(bad[0])}: {have[bad[0]]} vs model {want[bad[0]]}")
-        raise CheckpointError(f"{source}: variables do not fit the SAM2 model ({what})")
+    check_tree_shapes(variables, abstract, f"{source}: variables do not fit the SAM2 model")
 
 
 def sam2_model(cfg: SAM2Config):
@@ -180,7 +174,6 @@ def load_sam2(checkpoint: str | os.PathLike, config: str | os.PathLike | SAM2Con
 
 
 def _read_orbax(folder: Path, dtype: str | None) -> tuple[SAM2Config, dict]:
-    import orbax.checkpoint as ocp
 
     cfg_file, vdir = folder / CONFIG_FILE, (folder / VARIABLES_DIR).absolute()
     if not cfg_file.is_file() or not vdir.is_dir():
@@ -192,18 +185,8 @@ def _read_orbax(folder: Path, dtype: str | None) -> tuple[SAM2Config, dict]:
     if dtype is not None:
         cfg = cfg.replace(dtype=dtype)
     abstract = abstract_variables(sam2_model(cfg))
-    ckptr = ocp.StandardCheckpointer()
-    try:
-        saved = ckptr.metadata(vdir)
-        _check_against(getattr(saved, "item_metadata", saved), abstract, str(folder))
-        return cfg, ckptr.restore(vdir, abstract)
-    except CheckpointError:
-        raise
-    except Exception as e:  # orbax/tensorstore raise many types for damaged folders
-        msg = str(e).splitlines()[0] if str(e) else ""
-        raise CheckpointError(f"{folder}: cannot restore SAM2 variables ({type(e).__name__}: {msg})") from None
-    finally:
-        ckptr.close()
+    return cfg, restore_checked(vdir, abstract, f"{folder}: variables do not fit the SAM2 model", str(folder),
+                                "SAM2 variables")
 
 
 def save_sam2(path: str | os.PathLike, model: Any, variables: dict, overwrite: bool = False) -> Path:
