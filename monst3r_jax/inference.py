@@ -22,20 +22,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-
-def _mesh_shardings(ndev: int):
-    mesh = Mesh(np.array(jax.local_devices()[:ndev]), ("data",))
-    return NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
-
-
-def _jit(fwd, ndev: int, n_data: int):
-    if ndev == 1:
-        return jax.jit(fwd), None, None
-    data, repl = _mesh_shardings(ndev)
-    return jax.jit(fwd, in_shardings=(repl,) + (data,) * n_data, out_shardings=data), data, repl
+from monst3r_jax.jit import data_parallel_jit, mesh_shardings
 
 
 @functools.lru_cache(maxsize=32)
@@ -50,7 +39,7 @@ def _compiled(model: Any, bs: int, h: int, w: int, symmetrized: bool, ndev: int,
         pred1, pred2 = model.apply({"params": params}, img1, img2, s1, s2, symmetrized=symmetrized)
         return pred1["pts3d"], pred1["conf"], pred2["pts3d_in_other_view"], pred2["conf"]
 
-    return _jit(fwd, ndev, 2)
+    return data_parallel_jit(fwd, ndev, 2)
 
 
 @functools.lru_cache(maxsize=32)
@@ -60,7 +49,7 @@ def _compiled_encode(model: Any, bs: int, h: int, w: int, ts: tuple[int, int], n
     def enc(params, img):
         return model.apply({"params": params}, img, s, method="encode")
 
-    return _jit(enc, ndev, 1)
+    return data_parallel_jit(enc, ndev, 1)
 
 
 @functools.lru_cache(maxsize=32)
@@ -72,7 +61,7 @@ def _compiled_decode(model: Any, bs: int, h: int, w: int, ts1: tuple[int, int], 
         pred1, pred2 = model.apply({"params": params}, f1, q1, f2, q2, s1, s2, (h, w), method="decode")
         return pred1["pts3d"], pred1["conf"], pred2["pts3d_in_other_view"], pred2["conf"]
 
-    return _jit(dec, ndev, 4)
+    return data_parallel_jit(dec, ndev, 4)
 
 
 def _symmetric_order(pairs: np.ndarray) -> np.ndarray | None:
@@ -197,7 +186,7 @@ def pairwise_inference(model: Any, params: Any, images: np.ndarray, pairs: np.nd
     groups: dict[tuple, list[int]] = {}
     for e, k in enumerate(keys):
         groups.setdefault(k, []).append(e)
-    repl_sh = _mesh_shardings(ndev)[1] if ndev > 1 else None
+    repl_sh = mesh_shardings(ndev)[1] if ndev > 1 else None
     if repl_sh is not None:
         params = jax.device_put(params, repl_sh)
 

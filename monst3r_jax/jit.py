@@ -21,6 +21,8 @@ import os
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from monst3r_jax.aot import PersistentFunction, clear_loaded, persistent_cache_enabled
 from monst3r_jax.utils import release_memory
@@ -177,3 +179,19 @@ def materialize(tree, live):
     leaves, tdef = jax.tree_util.tree_flatten(tree)
     out = jax.lax.cond(live, lambda xs: list(xs), lambda xs: [jnp.zeros_like(x) for x in xs], leaves)
     return jax.tree_util.tree_unflatten(tdef, out)
+
+
+def mesh_shardings(ndev: int):
+    """(batch-sharded, replicated) NamedShardings over a 'data' mesh of the first ``ndev`` local devices."""
+    mesh = Mesh(np.array(jax.local_devices()[:ndev]), ("data",))
+    return NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
+
+
+def data_parallel_jit(fwd, ndev: int, n_data: int):
+    """``(jit(fwd), data sharding, replicated sharding)`` for ``fwd(params, *batch)``: ``n_data`` batch
+    arguments split over ``ndev`` devices, params replicated; one device: plain jit and no shardings."""
+    if ndev == 1:
+        return jax.jit(fwd), None, None
+    data, repl = mesh_shardings(ndev)
+    return jax.jit(fwd, in_shardings=(repl,) + (data,) * n_data, out_shardings=data), data, repl
+

@@ -28,10 +28,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from monst3r_jax.flow.base import check_flow_inputs
+from monst3r_jax.jit import data_parallel_jit
 from monst3r_jax.utils import aligned_empty
 
 __all__ = ["RAFTFlow", "directed_tasks"]
@@ -55,11 +55,7 @@ def _program(model: Any, iters: int, float16: bool, ndev: int):
         flow = jnp.moveaxis(flow.astype(jnp.float32), -1, 1)
         return flow.astype(jnp.float16) if float16 else flow
 
-    if ndev == 1:
-        return jax.jit(fwd), None, None
-    mesh = Mesh(np.array(jax.local_devices()[:ndev]), ("data",))
-    data, repl = NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
-    return jax.jit(fwd, in_shardings=(repl, data, data), out_shardings=data), data, repl
+    return data_parallel_jit(fwd, ndev, 2)
 
 
 class RAFTFlow:
