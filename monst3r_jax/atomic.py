@@ -125,8 +125,10 @@ def atomic_dir(path: str | os.PathLike):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
-    tmp = _make_tmp_dir(path)
+    tmp = None
     try:
+        with _sigint_deferred():  # a Ctrl-C between creating the folder and owning it would leave it behind
+            tmp = _make_tmp_dir(path)
         yield tmp
         with _sigint_deferred():
             if path.exists():
@@ -141,6 +143,7 @@ def atomic_dir(path: str | os.PathLike):
             else:
                 os.replace(tmp, path)
     except BaseException:
-        with _sigint_deferred():
-            shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            with _sigint_deferred():
+                shutil.rmtree(tmp, ignore_errors=True)
         raise
