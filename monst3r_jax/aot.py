@@ -302,7 +302,7 @@ class PersistentFunction:
         return folder / f"{self._fun.__name__}-{h_call}-{fingerprint}-{h_salt}.jexec"
 
     def _load_or_compile(self, arguments, statics, tree, avals, fingerprint):
-        from jax.experimental.serialize_executable import deserialize_and_load, serialize
+        from jax.experimental.serialize_executable import deserialize_and_load
 
         path = self._path(statics, tree, avals, fingerprint)
         if path is None:
@@ -320,10 +320,23 @@ class PersistentFunction:
                     return loaded
             except Exception:  # truncated, from an incompatible build, ...: compile it again below
                 pass
+        try:
+            return self._compile_and_store(arguments, path, fingerprint)
+        finally:
+            # XLA's compiler frees its (large) working memory into glibc's arenas, which keep it resident: the
+            # cold bench alignment's LM step compile left ~450 MB there, under the whole solve (RSS during the
+            # room_orbit solve 1380 -> 870 MB; `python benchmarks/align_e2e.py --scenes room_orbit --cache cold`)
+            release_memory()
+
+    def _compile_and_store(self, arguments, path, fingerprint):
+        from jax.experimental.serialize_executable import serialize
+
         lowered = self._make_jit().lower(**arguments)
         if not _storable(_LOWERED_CUSTOM_CALL.findall(lowered.as_text())):  # e.g. a host callback
             return lowered.compile()  # the usual path (JAX's cache), never stored
         compiled = _fresh_compile(lowered)
+        del lowered
+        release_memory()  # before the serialisation's copies, which would otherwise land above the garbage
         if not _storable(_CUSTOM_CALL.findall(compiled.as_text())):  # one that XLA's own passes introduced
             return compiled
         try:

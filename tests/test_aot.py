@@ -30,6 +30,9 @@ def spy(*a, **k):
     FLAGS.append(jax.config.jax_enable_compilation_cache)
     return _compile(*a, **k)
 compiler.backend_compile_and_load = spy
+RELEASED = []  # malloc_trim calls by the store (after each compile and each load)
+_release = aot.release_memory
+aot.release_memory = lambda: (RELEASED.append(1), _release())
 if sys.argv[3] == "foreign":  # files written on a machine with other CPU features
     aot.machine_fingerprint = lambda platform, kind: "f" * 24
 if sys.argv[3] == "oldjax":  # a JAX release whose internals were not checked
@@ -78,7 +81,8 @@ if sys.argv[3] == "oldjax":
     f(Pair(a, jnp.arange(3.0)), 0.5, k=7)
 ours = [str(w.message) for w in WARNED if "monst3r_jax.aot" in str(w.message)]
 print(json.dumps({"traces": len(TRACES), "chol": np.asarray(out["chol"]).tolist(),
-                  "s": np.asarray(out["s"]).tolist(), "warnings": ours, "flags": FLAGS, **extra}))
+                  "s": np.asarray(out["s"]).tolist(), "warnings": ours, "flags": FLAGS,
+                  "released": len(RELEASED), **extra}))
 """
 
 
@@ -105,8 +109,9 @@ def test_a_stored_executable_loads_in_a_new_process_without_tracing(tmp_path):
     first = _run(cache)
     assert first["traces"] == 1 and len(_files(cache)) == 1
     assert first["warnings"] == [] and first["flags"] and all(first["flags"])
+    assert first["released"] >= 1  # the compiler's freed memory handed back after the compile
     second = _run(cache)  # a new process: loaded from the file, the Python function is never traced
-    assert second["traces"] == 0
+    assert second["traces"] == 0 and second["released"] == 1
     chol, s = _reference(2)
     for out in (first, second):  # float32 program vs float64 numpy
         np.testing.assert_allclose(out["chol"], chol, rtol=0, atol=1e-5)
