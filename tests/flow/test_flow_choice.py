@@ -61,10 +61,13 @@ def _pairs_file(path, n=3, h=32, w=48):
     edges = make_pairs(n, "complete", symmetrize=True)
     sim = simulate_pair_predictions(depth, c2w, K, edges, seed=0)
     images = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
-    save_pairs(path, PairsData(edges=np.asarray(edges, np.int32), images=images, **sim))
+    # stored (all-static) masks: the self-mask stages (PairViewer, votes; tests/align/test_api_flow.py) are not
+    # under test here and were ~60% of this run's compile time; the flow term still needs the learned flows
+    masks = np.zeros((n, h, w), bool)
+    save_pairs(path, PairsData(edges=np.asarray(edges, np.int32), images=images, dynamic_masks=masks, **sim))
 
 
-@pytest.mark.slow  # the whole alignment compiles (~130 s at load 13 on 2 cores)
+@pytest.mark.slow  # the whole alignment compiles (~130 s at load 20 on 2 cores)
 def test_align_runs_learned_flow_and_records_it(tmp_path, monkeypatch):
     import jax
     import jax.numpy as jnp

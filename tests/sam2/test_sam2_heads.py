@@ -1,14 +1,15 @@
 """Frame-0 intermediates of the tiny SAM2.1 fixture (official code, CPU fp32) through our heads: prompt
 encoder, mask decoder (+ conv_s0/conv_s1), memory attention and memory encoder, each fed the stored inputs.
 
-Tolerance 1e-5 x max|reference| per array: float32 reorderings of these short chains (LayerNorms, softmaxes
-over <= 768 keys, a 2048-wide MLP) move values by ~1e-7 relative; a wrong layout, pairing or constant moves
-them by > 1e-2.
+Each head runs as one jitted program (as the predictor runs it). Tolerance 1e-5 x max|reference| per array:
+float32 reorderings of these short chains (LayerNorms, softmaxes over <= 768 keys, a 2048-wide MLP) move values
+by ~1e-7 relative; a wrong layout, pairing or constant moves them by > 1e-2.
 """
 
 import numpy as np
 import pytest
 from conftest import shared_path
+from sam2_video_common import jit_apply
 
 TOL = 1e-5
 
@@ -36,7 +37,7 @@ def test_prompt_encoder_no_prompt_embeddings(tiny):
     model, variables, io = tiny
     pe = lambda m: (m.sam_prompt_encoder.sparse_no_points(1), m.sam_prompt_encoder.dense_no_mask(1, 16, 16),  # noqa: E731
                     m.sam_prompt_encoder.dense_pe(16, 16))
-    sparse, dense, image_pe = model.apply(variables, method=pe)
+    sparse, dense, image_pe = jit_apply(model, variables, pe)
     _close(sparse, io["f0_maskdec_sparse_prompt_embeddings"])
     _close(dense, _nhwc(io["f0_maskdec_dense_prompt_embeddings"]))
     _close(image_pe, _nhwc(io["f0_maskdec_image_pe"])[0])
@@ -44,16 +45,16 @@ def test_prompt_encoder_no_prompt_embeddings(tiny):
 
 def test_mask_decoder_and_high_res_path(tiny):
     model, variables, io = tiny
-    s0, s1 = model.apply(variables, _nhwc(io["f0_neck_fpn0"]), _nhwc(io["f0_neck_fpn1"]),
-                         method=lambda m, a, b: m.sam_mask_decoder.project_high_res(a, b))
+    s0, s1 = jit_apply(model, variables, lambda m, a, b: m.sam_mask_decoder.project_high_res(a, b),
+                       _nhwc(io["f0_neck_fpn0"]), _nhwc(io["f0_neck_fpn1"]))
     _close(s0, _nhwc(io["f0_maskdec_high_res_feat_s0"]))
     _close(s1, _nhwc(io["f0_maskdec_high_res_feat_s1"]))
     assert bool(io["f0_maskdec_multimask_output"])
     args = (_nhwc(io["f0_maskdec_image_embeddings"]), _nhwc(io["f0_maskdec_image_pe"])[0],
             io["f0_maskdec_sparse_prompt_embeddings"], _nhwc(io["f0_maskdec_dense_prompt_embeddings"]),
             (_nhwc(io["f0_maskdec_high_res_feat_s0"]), _nhwc(io["f0_maskdec_high_res_feat_s1"])))
-    masks, iou, tokens, score = model.apply(variables, *args,
-                                            method=lambda m, *a: m.sam_mask_decoder(*a, multimask_output=True))
+    masks, iou, tokens, score = jit_apply(model, variables,
+                                          lambda m, *a: m.sam_mask_decoder(*a, multimask_output=True), *args)
     _close(masks, io["f0_maskdec_masks"])
     _close(iou, io["f0_maskdec_iou_pred"])
     _close(tokens, io["f0_maskdec_sam_tokens_out"])
@@ -64,16 +65,15 @@ def test_memory_attention_frame0(tiny):
     model, variables, io = tiny
     seq = lambda k: np.transpose(io[k], (1, 0, 2))  # noqa: E731  (L, B, C) -> (B, L, C)
     assert int(io["f0_memattn_num_obj_ptr_tokens"]) == 0
-    out = model.apply(variables, seq("f0_memattn_curr"), seq("f0_memattn_curr_pos"), seq("f0_memattn_memory"),
-                      seq("f0_memattn_memory_pos"), (16, 16), 0,
-                      method=lambda m, *a: m.memory_attention(*a))
+    out = jit_apply(model, variables, lambda m, *a: m.memory_attention(*a, (16, 16), 0), seq("f0_memattn_curr"),
+                    seq("f0_memattn_curr_pos"), seq("f0_memattn_memory"), seq("f0_memattn_memory_pos"))
     _close(out, seq("f0_memattn_out"))
 
 
 def test_memory_encoder_first_call(tiny):
     model, variables, io = tiny
-    feats, pos = model.apply(variables, _nhwc(io["memenc_first_pix_feat"]), _nhwc(io["memenc_first_masks_in"]),
-                             method=lambda m, a, b: m.memory_encoder(a, b))
+    feats, pos = jit_apply(model, variables, lambda m, a, b: m.memory_encoder(a, b),
+                           _nhwc(io["memenc_first_pix_feat"]), _nhwc(io["memenc_first_masks_in"]))
     _close(feats, _nhwc(io["memenc_first_features"]))
     _close(pos, _nhwc(io["memenc_first_pos"])[0])
 

@@ -104,9 +104,9 @@ def test_bad_files(tmp_path, tiny_pt):
 @pytest.fixture(scope="module")
 def full(tiny_pt):
     pytest.importorskip("monst3r_jax.sam2.model")
-    from monst3r_jax.sam2.load import load_sam2
+    from sam2_video_common import tiny_model
 
-    return load_sam2(tiny_pt, "tiny")
+    return tiny_model(tiny_pt.parent)[:2]  # load_sam2(tiny_pt, "tiny"), shared with the video tests
 
 
 def test_full_load_matches_encoder_conversion(full, tiny_sd, tmp_path):

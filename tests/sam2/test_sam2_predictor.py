@@ -15,6 +15,7 @@ import json
 import numpy as np
 import pytest
 from conftest import shared_path
+from sam2_video_common import jit_apply
 
 TOL = 1e-4
 PASSES = ("pass0_oddprompt", "pass1_evenprompt")
@@ -184,8 +185,8 @@ def test_empty_prompt_is_an_absent_object(tiny):
     assert float(empty["score"][0]) == -10.0 and float(full["score"][0]) == 10.0
     np.testing.assert_array_equal(empty["ptr"], np.asarray(variables["params"]["no_obj_ptr"])[0])
     # the same mask with the score forced positive differs from it by exactly no_obj_embed_spatial
-    mem_obj, _ = model.apply(variables, feats["pix_feat"], jnp.asarray(empty["low"])[None], jnp.ones((1, 1)), True,
-                             method="encode_memory")
+    mem_obj, _ = jit_apply(model, variables, lambda m, *a: m.encode_memory(*a, True), feats["pix_feat"],
+                           jnp.asarray(empty["low"])[None], jnp.ones((1, 1)))
     diff = np.asarray(empty["mem"]) - np.asarray(mem_obj).reshape(empty["mem"].shape)
     np.testing.assert_allclose(diff, np.broadcast_to(variables["params"]["no_obj_embed_spatial"], diff.shape),
                                atol=1e-6)
