@@ -25,7 +25,8 @@ PNP_MIN_SUCCESS = 0.5  # warn when PnP succeeded on fewer than this fraction of 
 
 BUNDLED_SMALL_MODEL = pathlib.Path(__file__).resolve().parent / "assets" / "small_model"
 
-__all__ = ["check_reconstruction", "check_arrays", "is_synthetic_only_model", "FOCAL_LO", "FOCAL_HI"]
+__all__ = ["check_reconstruction", "check_arrays", "is_synthetic_only_model", "NonFiniteOutputError",
+           "NetworkOutputCheck", "FOCAL_LO", "FOCAL_HI"]
 
 
 def _as_float(v) -> float | None:
@@ -110,3 +111,43 @@ def check_reconstruction(rec, weights=None, synthetic_input: bool = False) -> li
         out.append("these weights were trained on procedural synthetic clips only: on real footage expect "
                    "wrong depths, focal and poses (use converted MonST3R weights, see `monst3r-jax convert`)")
     return out
+
+
+class NonFiniteOutputError(ValueError):
+    """The network returned NaN / Inf for some pairs (broken weights, or an overflow on this input)."""
+
+
+class NetworkOutputCheck:
+    """Per-pair NaN / Inf check of the network stage's outputs, batch by batch.
+
+    ``check(rows, outputs) -> ok`` ((B,) bool: the rows whose pts1 / conf1 / pts2 / conf2 are all finite)
+    records the others; ``raise_if_any()`` then raises one `NonFiniteOutputError` line naming the pairs (i, j).
+    An error and not a warning: every later stage (MST focal and PnP, the objective's sums, the saved-pairs
+    file) needs finite points, so a run past this point would only end in a NaN solve or a refused file.
+    """
+
+    def __init__(self, edges):
+        self.edges = np.asarray(edges).reshape(-1, 2)
+        self.bad: dict[int, tuple[str, float]] = {}  # row -> (keys with non-finite values, fraction of values)
+
+    def check(self, rows, outputs: dict) -> np.ndarray:
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        ok = np.ones(len(rows), bool)
+        nonfinite = {k: ~np.isfinite(np.asarray(v)).reshape(len(rows), -1) for k, v in outputs.items()}
+        for b, r in enumerate(rows):
+            keys = [k for k, m in nonfinite.items() if m[b].any()]
+            if keys:
+                ok[b] = False
+                frac = sum(float(nonfinite[k][b].sum()) for k in keys) / sum(m[b].size for m in nonfinite.values())
+                self.bad[int(r)] = ("/".join(keys), frac)
+        return ok
+
+    def raise_if_any(self) -> None:
+        if not self.bad:
+            return
+        rows = sorted(self.bad)
+        shown = "; ".join(f"({self.edges[r, 0]}, {self.edges[r, 1]}) {self.bad[r][0]} {self.bad[r][1]:.1%}"
+                          for r in rows[:6]) + (" ..." if len(rows) > 6 else "")
+        raise NonFiniteOutputError(f"the network returned non-finite values (NaN/Inf) for {len(rows)} of "
+                                   f"{len(self.edges)} pairs (i, j): {shown}; the weights are broken or overflow "
+                                   "on this input (nothing was aligned)")

@@ -26,6 +26,7 @@ from monst3r_jax.align.graph import make_pairs
 from monst3r_jax.align.pairs_io import PairsData
 from monst3r_jax.align.pairs_writer import PairsWriter
 from monst3r_jax.flow.choice import check_flow_choice, describe_flow, make_flow_backend
+from monst3r_jax.health import NetworkOutputCheck
 from monst3r_jax.images import Frames, InputError, load_frames
 from monst3r_jax.reconstruction import Reconstruction
 from monst3r_jax.utils import peak_rss_mb
@@ -82,10 +83,14 @@ def _as_frames(frames_or_path, cfg: PipelineConfig) -> Frames:
 
 def predict_pairs(frames: Frames, model, params, edges: np.ndarray, batch_size: int = 16,
                   progress: bool = True) -> PairsData:
-    """Network on every edge -> `PairsData` (the saved-pairs layout)."""
+    """Network on every edge -> `PairsData` (the saved-pairs layout); `health.NonFiniteOutputError` (one line
+    naming the pairs) when any pair's outputs hold NaN / Inf."""
     from monst3r_jax.inference import pairwise_inference
 
     out = pairwise_inference(model, params, frames.normalized(), edges, batch_size=batch_size, progress=progress)
+    check = NetworkOutputCheck(edges)
+    check.check(np.arange(len(edges)), out)
+    check.raise_if_any()
     return PairsData(edges=np.asarray(edges, np.int32), pts1=out["pts1"], conf1=out["conf1"], pts2=out["pts2"],
                      conf2=out["conf2"], images=frames.images)
 
@@ -93,12 +98,20 @@ def predict_pairs(frames: Frames, model, params, edges: np.ndarray, batch_size: 
 def predict_pairs_to_file(path, frames: Frames, model, params, edges: np.ndarray, batch_size: int = 16,
                           progress: bool = True, meta: str = "") -> None:
     """Network on every edge, streamed into the saved-pairs file ``path`` (`PairsWriter`): the host holds
-    one batch of outputs, not the clip's; ``load_pairs(path)`` equals `predict_pairs`' result."""
+    one batch of outputs, not the clip's; ``load_pairs(path)`` equals `predict_pairs`' result. Non-finite
+    outputs: `health.NonFiniteOutputError` after the stage, and no file."""
     from monst3r_jax.inference import pairwise_inference
+
+    check = NetworkOutputCheck(edges)
+
+    def sink(rows, out):  # the finite rows are written; the others are named after the whole stage
+        ok = check.check(rows, out)
+        writer.write(rows[ok], **{k: v[ok] for k, v in out.items()})
 
     with PairsWriter(path, edges, frames.images, meta=meta) as writer:
         pairwise_inference(model, params, frames.normalized(), edges, batch_size=batch_size, progress=progress,
-                           sink=lambda rows, out: writer.write(rows, **out))
+                           sink=sink)
+        check.raise_if_any()  # inside the block: the writer then removes its partial file
 
 
 def _pair_viewer_reconstruction(pairs: PairsData) -> Reconstruction:
@@ -255,4 +268,7 @@ def single_frame_depth(frames, model, params, batch_size: int = 16, progress: bo
         raise InputError("single_frame_depth: no frames")
     pairs = np.stack([np.arange(n), np.arange(n)], 1)
     out = pairwise_inference(model, params, images, pairs, batch_size=batch_size, progress=progress)
+    check = NetworkOutputCheck(pairs)
+    check.check(np.arange(n), out)
+    check.raise_if_any()
     return np.ascontiguousarray(out["pts1"][..., 2], np.float32)

@@ -77,3 +77,25 @@ def test_interrupted_stream_leaves_nothing(setup, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         predict_pairs_to_file(tmp_path / "p.npz", frames, model, params, edges, batch_size=3, progress=False)
     assert len(calls) == 2 and os.listdir(tmp_path) == []
+
+
+def test_nonfinite_outputs_name_the_pairs(setup, tmp_path, monkeypatch):
+    """A NaN in frame 4's input makes every pair with frame 4 non-finite (pairs are independent rows): both
+    network-stage paths refuse them in one line naming exactly those pairs, and the streamed one leaves no file."""
+    from monst3r_jax.health import NonFiniteOutputError
+
+    model, params, frames, edges, _ = setup
+    images = frames.normalized()
+    images[4, 10, 20, 0] = np.nan
+    monkeypatch.setattr(Frames, "normalized", lambda self: images)
+    bad = [(int(i), int(j)) for i, j in edges if 4 in (i, j)]
+    shown = "; ".join(f"({i}, {j}) pts1/conf1/pts2/conf2" for i, j in bad[:6])
+    for run in (lambda: predict_pairs(frames, model, params, edges, batch_size=3, progress=False),
+                lambda: predict_pairs_to_file(tmp_path / "pairs.npz", frames, model, params, edges, batch_size=3,
+                                              progress=False)):
+        with pytest.raises(NonFiniteOutputError) as e:
+            run()
+        msg = str(e.value)
+        assert f"for {len(bad)} of {len(edges)} pairs (i, j)" in msg and "\n" not in msg
+        assert all(f"({i}, {j})" in msg for i, j in bad[:6]) and shown.split(";")[0] in msg
+    assert os.listdir(tmp_path) == []
