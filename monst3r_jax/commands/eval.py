@@ -19,6 +19,9 @@
   alignment computes its own DIS flow, as the official run did; cached in DIR/_pairs/), aligned with
   ``monst3r_jax.align.api.global_align`` (--solver lm by default, or adam), written to DIR/<scene>/ and
   compared with the official optimiser's results stored in the bench (DIR/table_synthetic_vs_official.md).
+* ``--masks gt`` (the official --use_gt_mask; the paper's DUSt3R-with-mask baseline) aligns with the benchmark's
+  ground-truth dynamic masks instead of the estimated ones (synthetic: gt.npz; Sintel:
+  training/dynamic_label_perfect); ``--masks DIR`` with the masks in DIR/<seq>/, one file per frame.
 A sequence whose DIR/<seq>/metrics.json exists with the same settings (frames, size, solver, ...) is
 skipped (--overwrite recomputes the metrics of existing predictions). Tables: DIR/table_<benchmark>_<kind>.md/.json.
 """
@@ -39,6 +42,9 @@ BENCHMARK_NAMES = ("bonn_depth", "bonn_pose", "davis", "kitti_depth", "nyu_depth
 ERROR_LOG_DATASET = {"sintel_pose": "sintel", "tum_pose": "tum", "scannet_pose": "scannet", "bonn_pose": "bonn",
                      "davis": "davis", "synthetic": "synthetic"}
 EVAL_FLOW_LOSS_THRE = 20.0  # the eval scripts' value (the demo uses 25), PIPELINE §5.1
+# the benchmarks whose data holds ground-truth dynamic masks (--masks gt): the bench's gt.npz 'dynamic_mask',
+# Sintel's training/dynamic_label_perfect (PIPELINE §9)
+GT_MASK_BENCHMARKS = ("synthetic", "sintel_pose", "sintel_depth")
 
 
 def add_parser(sub):
@@ -63,6 +69,11 @@ def add_parser(sub):
     add_flow_arguments(p, default=None,
                        when="default: dis, or with --flow-weights the official protocol's network: raft (RAFT v1, "
                             "raft-sintel.pth) on the Sintel benchmarks, sea-raft elsewhere")
+    p.add_argument("--masks", default=None, metavar="gt|DIR",
+                   help="dynamic masks used in the alignment instead of the estimated ones (the official "
+                        "--use_gt_mask, the paper's DUSt3R-with-mask baseline): 'gt' = the benchmark's ground truth "
+                        f"({', '.join(GT_MASK_BENCHMARKS)}), or DIR with DIR/<seq>/ holding one .png / .npy per "
+                        "frame in name order (non-zero = dynamic)")
     p.add_argument("--overwrite", action="store_true", help="recompute metrics even if metrics.json exists")
     p.add_argument("--official-quat-quirk", action="store_true",
                    help="TUM/Bonn: misread GT quaternions as the official code does (changes RPE only)")
@@ -107,7 +118,7 @@ class _NetworkReconstructor:
             self._model = load_model(self.args.weights)
         return self._model
 
-    def __call__(self, seq_out: Path, images: list, run: dict) -> None:
+    def __call__(self, seq_out: Path, images: list, run: dict, mask_files: list | None = None) -> None:
         from monst3r_jax.cli import UserError
 
         if self.args.benchmark == "nyu_depth":
@@ -133,7 +144,12 @@ class _NetworkReconstructor:
         cfg = PipelineConfig(size=a.size, num_frames=len(images), scene_graph=run.get("scene_graph",
                              "swinstride-5-noncyclic"), batch_size=a.batch_size, solver=a.solver, align=align,
                              lm_iters=a.lm_iters, progress=False, flow=_flow(a), flow_weights=a.flow_weights)
-        rec = reconstruct(frames, model, params, cfg)
+        masks = None
+        if mask_files is not None:  # the frames' own crop (or resize) geometry, nearest sampling
+            from monst3r_jax.io.mask_files import read_mask_files
+
+            masks = read_mask_files(mask_files, frames.images.shape[1:3], frames.original_sizes, a.size)
+        rec = reconstruct(frames, model, params, cfg, dynamic_masks=masks)
         write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
 
     def _single_frame(self, seq_out: Path, images: list, run: dict) -> None:
@@ -167,8 +183,9 @@ def _settings(args, **extra) -> dict:
     # the flow only when learned: metrics.json of earlier (DIS) runs keep matching
     flow = _flow(args)
     learned = {"flow": flow, "flow_weights": str(args.flow_weights)} if flow != "dis" else {}
+    masks = {"masks": args.masks if args.masks == "gt" else str(Path(args.masks).resolve())} if args.masks else {}
     return {"frames": args.frames, "solver": args.solver or "lm", "niter": args.niter, "lm_iters": args.lm_iters,
-            **learned, **extra}
+            **learned, **masks, **extra}
 
 
 def _synthetic_items(args, out: Path):
@@ -194,13 +211,61 @@ def _synthetic_items(args, out: Path):
         def recon(scene=scene, seq_out=seq_out, pairs=pairs, n=n, full=len(c2w)):
             export_scene_pairs(scene, pairs, frames=n if n < full else 0)
             align_pairs_to_folder(pairs, seq_out, solver=args.solver or "lm", niter=args.niter,
-                                  lm_iters=args.lm_iters)
+                                  lm_iters=args.lm_iters, dynamic_masks=_synthetic_masks(args, scene))
 
         yield EvalItem(scene.name, seq_out, c2w[:n], (lambda d=depth[:n]: d), SYNTHETIC_DEPTH, recon,
                        _settings(args, frames=n))
 
 
+def _synthetic_masks(args, scene: Path):
+    """--masks for a bench scene: None, or ``(n, (H, W)) -> (n, H, W) bool`` (`runner.align_pairs_to_folder`)."""
+    if args.masks is None:
+        return None
+
+    def masks(n, hw):
+        from monst3r_jax.eval.runner import load_synthetic_masks
+        from monst3r_jax.io.mask_files import read_mask_folder
+
+        if args.masks != "gt":
+            return read_mask_folder(Path(args.masks) / scene.name, n, hw, take_first=True)
+        m = load_synthetic_masks(scene)[:n]
+        if m.shape[1:] != tuple(hw):
+            raise ValueError(f"{scene}/gt.npz: dynamic_mask is {m.shape[1:]}, the pairs are {tuple(hw)}")
+        return m
+
+    return masks
+
+
+def _mask_files(args, seq) -> list[Path] | None:
+    """--masks for a real benchmark's sequence: the mask file of each of its frames (None: estimated masks)."""
+    if args.masks is None:
+        return None
+    if args.masks == "gt":
+        from monst3r_jax.eval.benchmarks import sintel_gt_mask_files
+
+        return sintel_gt_mask_files(seq)  # GT_MASK_BENCHMARKS: only Sintel among the real ones
+    from monst3r_jax.io.mask_files import mask_files
+
+    return mask_files(Path(args.masks) / seq.name, len(seq.images), take_first=True)
+
+
+def _check_masks(args) -> None:
+    """--masks before any work: 'gt' only where the benchmark has ground truth; DIR must exist."""
+    from monst3r_jax.cli import UserError
+
+    if args.masks is None:
+        return
+    if args.benchmark == "nyu_depth":
+        raise UserError("--masks: nyu_depth is single-frame depth, without the alignment the masks enter")
+    if args.masks == "gt" and args.benchmark not in GT_MASK_BENCHMARKS:
+        raise UserError(f"--masks gt: the {args.benchmark} benchmark has no ground-truth dynamic masks (those with "
+                        f"them: {', '.join(GT_MASK_BENCHMARKS)}); give --masks DIR with DIR/<seq>/ mask files")
+    if args.masks != "gt" and not Path(args.masks).is_dir():
+        raise UserError(f"--masks {args.masks}: no such folder")
+
+
 def _benchmark_items(args, out: Path, recon: _NetworkReconstructor):
+    from monst3r_jax.cli import UserError
     from monst3r_jax.eval.benchmarks import BENCHMARKS, load_benchmark
     from monst3r_jax.eval.runner import EvalItem
 
@@ -222,8 +287,13 @@ def _benchmark_items(args, out: Path, recon: _NetworkReconstructor):
             loader = (lambda s=s, n=n: s.load_gt_depth()[:n])
         protocols = {spec["depth"]["align"]: spec["depth"]} if loader is not None else None
         r = {**run, **s.extra}
+        try:
+            masks = _mask_files(args, s)
+        except (ValueError, FileNotFoundError) as e:
+            raise UserError(f"--masks {args.masks}: {e}") from None
+        masks = masks[:n] if masks is not None else None
         yield EvalItem(s.name, out / s.name, gt_c2w, loader, protocols,
-                       (lambda o=out / s.name, im=images, r=r: recon(o, im, r)),
+                       (lambda o=out / s.name, im=images, r=r, m=masks: recon(o, im, r, m)),
                        _settings(args, frames=n, size=args.size, **r))
 
 
@@ -252,6 +322,7 @@ def run(args) -> int:
     from monst3r_jax.outputs import check_writable_parent, refuse_overlap
 
     check_flow_choice(_flow(args), args.flow_weights)
+    _check_masks(args)
     if args.benchmark == "synthetic" and _flow(args) != "dis":
         raise UserError("--benchmark synthetic aligns with DIS flow, as the official bench run did: drop --flow")
     out = Path(args.output)

@@ -143,6 +143,17 @@ def sintel_sequences(root, task: str = "pose", seqs=None) -> list[Sequence]:
     return out
 
 
+def sintel_gt_mask_files(seq: Sequence) -> list[Path]:
+    """Sintel ground-truth dynamic masks of a sequence's frames: training/dynamic_label_perfect/<seq>/<frame>.png
+    (the official ``sintel_get_dynamics.py --threshold 0.1`` output; PIPELINE §9), one per image, same names."""
+    files = [p.parent.parent.parent / "dynamic_label_perfect" / p.parent.name / p.name for p in seq.images]
+    missing = [p for p in files if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"Sintel {seq.name}: {len(missing)} of {len(files)} ground-truth dynamic masks "
+                                f"missing (first {missing[0]}; made by the official sintel_get_dynamics.py)")
+    return files
+
+
 # ----------------------------------------------------------------------------- TUM dynamics
 def read_tum_list(path: Path) -> tuple[np.ndarray, list[list[str]]]:
     """TUM list file (rgb.txt, groundtruth.txt): (timestamps (M,), remaining fields per line)."""

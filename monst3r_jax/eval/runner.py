@@ -168,6 +168,15 @@ def load_synthetic_gt(scene_dir) -> tuple[np.ndarray, np.ndarray]:
         return g["c2w"].astype(np.float64), g["depth"].astype(np.float32)
 
 
+def load_synthetic_masks(scene_dir) -> np.ndarray:
+    """(N,H,W) bool ground-truth dynamic masks of a synthetic bench scene (gt.npz 'dynamic_mask')."""
+    p = Path(scene_dir) / "gt.npz"
+    with np.load(p) as g:
+        if "dynamic_mask" not in g.files:
+            raise ValueError(f"{p}: missing array 'dynamic_mask' (needed by --masks gt)")
+        return g["dynamic_mask"].astype(bool)
+
+
 @dataclass
 class EvalItem:
     """One sequence to evaluate.
@@ -422,9 +431,11 @@ def export_scene_pairs(scene_dir, out_npz, frames: int = 0, script=None) -> Path
 
 
 def align_pairs_to_folder(pairs_path, seq_out, solver: str = "lm", niter: int = 300, lm_iters: int | None = None,
-                          progress: bool = False) -> dict:
+                          progress: bool = False, dynamic_masks=None) -> dict:
     """`global_align` on a saved-pairs file -> official output folder in seq_out + ``run.json``
-    (wall_s: load + alignment + writing, peak_rss_mb of this process so far, per-stage timings)."""
+    (wall_s: load + alignment + writing, peak_rss_mb of this process so far, per-stage timings).
+    ``dynamic_masks``: None (the self masks), or a callable ``(n_frames, (H, W)) -> (N, H, W) bool`` giving the
+    masks used instead (ground truth or the user's: the official ``--use_gt_mask``)."""
     import time
 
     from monst3r_jax.align.api import global_align
@@ -435,7 +446,9 @@ def align_pairs_to_folder(pairs_path, seq_out, solver: str = "lm", niter: int = 
 
     t0 = time.perf_counter()
     pairs = load_pairs(pairs_path)
-    res = global_align(pairs, AlignConfig(niter=niter), solver=solver, lm_iters=lm_iters, progress=progress)
+    masks = None if dynamic_masks is None else dynamic_masks(pairs.n_frames, pairs.hw)
+    res = global_align(pairs, AlignConfig(niter=niter), solver=solver, lm_iters=lm_iters, progress=progress,
+                       dynamic_masks=masks)
     rec = res.to_reconstruction(pairs.images, {"pairs": pairs.n_edges, "solver": solver})
     write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
     info = {"solver": solver, "niter": niter, "lm_iters": lm_iters, "frames": pairs.n_frames, "edges": pairs.n_edges,

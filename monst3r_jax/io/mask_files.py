@@ -49,24 +49,40 @@ def _to_working(m: np.ndarray, hw: tuple[int, int], original, size: int | None) 
     return np.asarray(im.resize((w, h), PIL.Image.NEAREST)) > 127
 
 
-def read_mask_folder(folder, n_frames: int, hw: tuple[int, int], original_sizes=None, size: int | None = None,
-                     flag: str = "--masks") -> np.ndarray:
-    """(N, H, W) bool dynamic masks (True = dynamic) at the working resolution ``hw``.
-
-    ``original_sizes``: the frames' (width, height) before resizing, with ``size`` (512 / 224) the frames'
-    resize rule; a mask of that size is cropped exactly as its frame was. Raises ValueError (one line, naming
-    ``flag``) on a missing folder, a wrong count or an unreadable file.
-    """
+def mask_files(folder, n_frames: int, flag: str = "--masks", take_first: bool = False) -> list[pathlib.Path]:
+    """The folder's .png / .npy files in name order, one per frame (``take_first``: more files are allowed and
+    the first ``n_frames`` are used, as for an evaluation on the first frames of a sequence)."""
     d = pathlib.Path(folder)
     if not d.is_dir():
         raise ValueError(f"{flag} {folder}: no such folder")
     files = sorted((p for p in d.iterdir() if p.suffix.lower() in MASK_EXTS), key=lambda p: p.name)
-    if len(files) != n_frames:
+    if len(files) != n_frames and not (take_first and len(files) > n_frames):
         raise ValueError(f"{flag} {folder}: {len(files)} mask files ({', '.join(MASK_EXTS)}) for {n_frames} frames")
-    out = np.empty((n_frames, *hw), bool)
+    return files[:n_frames]
+
+
+def read_mask_files(files, hw: tuple[int, int], original_sizes=None, size: int | None = None,
+                    flag: str = "--masks") -> np.ndarray:
+    """(N, H, W) bool dynamic masks (True = dynamic) of ``files`` (one per frame) at the working resolution
+    ``hw``; ``original_sizes`` / ``size``: as `read_mask_folder`."""
+    files = [pathlib.Path(p) for p in files]
+    out = np.empty((len(files), *hw), bool)
     for i, p in enumerate(files):
         orig = original_sizes[i] if original_sizes is not None else None
         out[i] = _to_working(_read_one(p, flag), hw, orig, size)
     if out.all():  # the flow term would average over no pixel
-        raise ValueError(f"{flag} {folder}: every pixel of every mask is dynamic (nothing static is left)")
+        where = files[0].parent if files else "(no files)"
+        raise ValueError(f"{flag} {where}: every pixel of every mask is dynamic (nothing static is left)")
     return out
+
+
+def read_mask_folder(folder, n_frames: int, hw: tuple[int, int], original_sizes=None, size: int | None = None,
+                     flag: str = "--masks", take_first: bool = False) -> np.ndarray:
+    """(N, H, W) bool dynamic masks (True = dynamic) at the working resolution ``hw``.
+
+    ``original_sizes``: the frames' (width, height) before resizing, with ``size`` (512 / 224) the frames'
+    resize rule; a mask of that size is cropped exactly as its frame was. Raises ValueError (one line, naming
+    ``flag``) on a missing folder, a wrong count (``take_first``: see `mask_files`) or an unreadable file.
+    """
+    files = mask_files(folder, n_frames, flag, take_first)
+    return read_mask_files(files, hw, original_sizes, size, flag)
