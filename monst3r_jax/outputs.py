@@ -203,6 +203,18 @@ def check_writable_parent(out: str | os.PathLike, flag: str = "--output") -> Non
     target = anc if anc != out else out.parent
     if not os.access(target, os.W_OK | os.X_OK):
         raise ValueError(f"{flag} {out}: folder {target} is not writable")
+    # access() answers for the permission bits only: root passes them, and read-only mounts, ACLs or a folder
+    # like /proc/self refuse a new entry anyway; a folder created and removed at once is the real test
+    # (named as `atomic_dir`'s temporaries, so one left by a kill here is removed by the next run)
+    probe = target / f".{out.name}.tmp-{os.getpid()}-probe"
+    try:
+        probe.mkdir()
+    except FileExistsError:
+        pass
+    except OSError as e:
+        raise ValueError(f"{flag} {out}: folder {target} is not writable ({e.strerror or e})") from None
+    else:
+        probe.rmdir()
 
 
 def check_output_folder(out: str | os.PathLike, overwrite: bool = False, inputs=(), flag: str = "--output") -> None:

@@ -123,7 +123,7 @@ def _main(argv) -> int:
         return e.code
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder (see the /proc case)")
 def test_unwritable_output_parent(world, capsys):
     ro = world / "ro"
     ro.mkdir()
@@ -133,3 +133,18 @@ def test_unwritable_output_parent(world, capsys):
         assert f"folder {ro} is not writable" in capsys.readouterr().err
     finally:
         ro.chmod(0o700)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux /proc")
+@pytest.mark.parametrize("bits_pass", [False, True], ids=["as-is", "permission-bits-pass"])
+def test_output_where_not_even_root_can_create_a_folder(world, capsys, monkeypatch, bits_pass):
+    """/proc/self takes no new entries for any user, root included; with access() passing (what root with
+    CAP_DAC_OVERRIDE gets) the refusal still comes first, from creating a folder there."""
+    if bits_pass:
+        monkeypatch.setattr(os, "access", lambda *a, **k: True)
+    proc = pathlib.Path("/proc/self").resolve()
+    before = _tree(world)
+    assert main(R(inp=str(world / "clip"), out=str(proc / "out"))) == 2
+    err = capsys.readouterr().err
+    assert f"folder {proc} is not writable" in err and err.count("\n") == 1, err
+    assert _tree(world) == before
