@@ -59,3 +59,42 @@ def test_sigint_while_writing_leaves_a_complete_folder_and_no_temporary(tmp_path
     frames = json.loads((out / MARKER).read_text())["frames"]
     assert frames in (2, 3)  # the new folder (2 frames) or the previous one (3), complete either way
     assert np.loadtxt(out / "pred_traj.txt").shape == (frames, 8)
+
+
+def test_sigint_during_the_adam_solve_exits_130_and_leaves_nothing(tmp_path):
+    """SIGINT in the middle of an Adam chunk (after the second 'iteration' event of --log-json): exit 130, one
+    "interrupted" line, no output and no temporary folder. The 60 s bound only guards against a hang (the
+    latency itself: benchmarks/interrupt.py)."""
+    from monst3r_jax.data.synthetic import make_scene
+
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i, im in enumerate(make_scene("room_handheld", n_frames=3, H=64, W=96, seed=0).rgb):
+        PIL.Image.fromarray(im).save(clip / f"{i:03d}.png")
+        (tmp_path / "masks").mkdir(exist_ok=True)
+        np.save(tmp_path / "masks" / f"{i:03d}.npy", np.zeros((64, 96), bool))  # given masks: no mask stages
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
+    env.pop("MONST3R_DEBUG", None)
+    cmd = [sys.executable, "-m", "monst3r_jax.cli", "reconstruct", str(clip), "--weights",
+           str(REPO / "monst3r_jax" / "assets" / "small_model"), "--output", str(tmp_path / "out"), "--size", "224",
+           "--solver", "adam", "--niter", "100000", "--log-json", "--masks", str(tmp_path / "masks")]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []
+        for line in proc.stdout:
+            if '"event": "iteration"' in line and '"adam"' in line:
+                seen.append(time.monotonic())
+                if len(seen) == 2:
+                    break
+        assert len(seen) == 2, proc.communicate()[1][-2000:]
+        time.sleep((seen[1] - seen[0]) / 2)
+        t = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        latency = time.monotonic() - t
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "monst3r-jax reconstruct: interrupted", err
+    assert "Traceback" not in err and latency < 60
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip", "masks"]  # no output, no .out.tmp-*
