@@ -4,7 +4,7 @@
 
 Each check returns plain sentences (no exceptions): the commands print them, put them into the summary,
 the output folder's marker file and the report's warnings panel. Checks: a non-finite objective or
-parameters (a diverged solve), PnP failing on most frames (feed-forward poses fall back to identity),
+parameters (a diverged solve), a solve stopped by non-finite values, PnP failing on most frames (feed-forward poses fall back to identity),
 an implausible focal length, and the bundled synthetic-only small model run on real footage.
 """
 
@@ -71,6 +71,13 @@ def _frames(idx: np.ndarray, k: int = 6) -> str:
     return s + (" ..." if len(idx) > k else "")
 
 
+def _stop_warning(meta: dict) -> list[str]:
+    if str(meta.get("solver stop", "")) != "non_finite":  # solution.Stop.NON_FINITE
+        return []
+    return ["the solver met non-finite values and stopped at its last finite iterate (stop: non_finite): the "
+            "result may be far from converged (try --solver adam or other weights)"]
+
+
 def _pnp_warning(meta: dict) -> list[str]:
     m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(meta.get("pnp success", "")))
     if not m:
@@ -106,7 +113,7 @@ def check_reconstruction(rec, weights=None, synthetic_input: bool = False) -> li
     clip (the demo), for which the bundled small model is the right one."""
     meta = getattr(rec, "meta", {}) or {}
     out = check_arrays(rec.c2w, rec.intrinsics, rec.depths, meta.get("final objective"))
-    out += _pnp_warning(meta)
+    out += _stop_warning(meta) + _pnp_warning(meta)
     if not synthetic_input and is_synthetic_only_model(weights):
         out.append("these weights were trained on procedural synthetic clips only: on real footage expect "
                    "wrong depths, focal and poses (use converted MonST3R weights, see `monst3r-jax convert`)")

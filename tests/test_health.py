@@ -39,6 +39,12 @@ def test_non_finite_parameters_name_the_frames():
     assert any(w.startswith("depth maps contain non-finite values") and "frames 3" in w for w in ws), ws
 
 
+@pytest.mark.parametrize("stop,warned", [("non_finite", True), ("converged", False), ("max_iters", False)])
+def test_non_finite_stop(stop, warned):
+    ws = check_reconstruction(_rec(meta={"final objective": "0.5", "solver stop": stop}))
+    assert any("stop: non_finite" in w for w in ws) == warned and len(ws) == int(warned)
+
+
 @pytest.mark.parametrize("text,warned", [("0/6", True), ("2/6", True), ("3/6", False), ("6/6", False)])
 def test_pnp_failing_on_most_frames(text, warned):
     ws = check_reconstruction(_rec(meta={"pnp success": text}))

@@ -45,10 +45,10 @@ class AlignResult:
     def to_reconstruction(self, images: np.ndarray, meta: dict | None = None,
                           dynamic_masks: np.ndarray | None = None) -> Reconstruction:
         """The output record: ``images`` (N, H, W, 3) uint8 (the pairs' frames); ``meta`` first, then the
-        stage times and the final objective; ``dynamic_masks`` instead of this result's (e.g. the SAM2-only
+        stage times, the final objective and the last solve's stop reason; ``dynamic_masks`` instead of this result's (e.g. the SAM2-only
         masks of parity mode, `pipeline.output_masks`)."""
         m = {**(meta or {}), **{f"time {k} (s)": f"{v:.2f}" for k, v in self.timings.items()},
-             "final objective": f"{self.losses['total']:.6g}"}
+             "final objective": f"{self.losses['total']:.6g}", "solver stop": self.history.stop}
         return Reconstruction(images=images, c2w=self.c2w, intrinsics=self.intrinsics, depths=self.depths,
                               conf=self.conf, init_conf=self.init_conf,
                               dynamic_masks=self.dynamic_masks if dynamic_masks is None else dynamic_masks,
