@@ -4,8 +4,9 @@
 
 Each check returns plain sentences (no exceptions): the commands print them, put them into the summary,
 the output folder's marker file and the report's warnings panel. Checks: a non-finite objective or
-parameters (a diverged solve), a solve stopped by non-finite values, PnP failing on most frames (feed-forward poses fall back to identity),
-an implausible focal length, and the bundled synthetic-only small model run on real footage.
+parameters (a diverged solve), a solve stopped by non-finite values, PnP failing on most frames
+(feed-forward poses fall back to identity), an implausible focal length, and the bundled synthetic-only
+small model run on real footage. `NetworkOutputCheck` refuses non-finite network outputs per pair.
 """
 
 from __future__ import annotations

@@ -45,8 +45,8 @@ class AlignResult:
     def to_reconstruction(self, images: np.ndarray, meta: dict | None = None,
                           dynamic_masks: np.ndarray | None = None) -> Reconstruction:
         """The output record: ``images`` (N, H, W, 3) uint8 (the pairs' frames); ``meta`` first, then the
-        stage times, the final objective and the last solve's stop reason; ``dynamic_masks`` instead of this result's (e.g. the SAM2-only
-        masks of parity mode, `pipeline.output_masks`)."""
+        stage times, the final objective and the last solve's stop reason; ``dynamic_masks`` instead of this
+        result's (e.g. the SAM2-only masks of parity mode, `pipeline.output_masks`)."""
         m = {**(meta or {}), **{f"time {k} (s)": f"{v:.2f}" for k, v in self.timings.items()},
              "final objective": f"{self.losses['total']:.6g}", "solver stop": self.history.stop}
         return Reconstruction(images=images, c2w=self.c2w, intrinsics=self.intrinsics, depths=self.depths,

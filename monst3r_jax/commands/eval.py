@@ -293,7 +293,7 @@ def _benchmark_items(args, out: Path, recon: _NetworkReconstructor):
             raise UserError(f"--masks {args.masks}: {e}") from None
         masks = masks[:n] if masks is not None else None
         yield EvalItem(s.name, out / s.name, gt_c2w, loader, protocols,
-                       (lambda o=out / s.name, im=images, r=r, m=masks: recon(o, im, r, m)),
+                       (lambda o=out / s.name, im=images, r=r, m=masks: recon(o, im, r, mask_files=m)),
                        _settings(args, frames=n, size=args.size, **r))
 
 

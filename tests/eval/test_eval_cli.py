@@ -190,7 +190,7 @@ def test_depth_benchmark_reconstruction_contract(tmp_path, monkeypatch, capsys):
         gt_io.write_sintel_dpt(d, gt[i])
     calls = []
 
-    def fake(self, seq_out, images, run):
+    def fake(self, seq_out, images, run, mask_files=None):
         calls.append(([p.name for p in images], run))
         seq_out.mkdir(parents=True, exist_ok=True)
         for i in range(len(images)):
