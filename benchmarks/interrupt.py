@@ -29,6 +29,12 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT to its default, so Python installs its KeyboardInterrupt handler even
+    when this process was started with SIGINT ignored (a shell's background job)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def write_clip(folder: pathlib.Path, frames: int) -> None:
     import PIL.Image
 
@@ -42,15 +48,17 @@ def write_clip(folder: pathlib.Path, frames: int) -> None:
 
 
 def interrupt_once(clip: pathlib.Path, out: pathlib.Path, fraction: float = 0.5, niter: int = 100000,
-                   start_timeout: float = 600.0) -> dict:
+                   start_timeout: float = 600.0, hang_s: float = 120.0) -> dict:
     """One run: wait for the second Adam 'iteration' event, sleep ``fraction`` of the time between the first
     two, SIGINT -> {'latency_s', 'chunk_s', 'returncode', 'stderr_last'}."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
+    # faulthandler: a run still alive ``hang_s`` after the signal is sent SIGABRT, which prints every thread's stack
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"}
     env.pop("MONST3R_DEBUG", None)
     cmd = [sys.executable, "-m", "monst3r_jax.cli", "reconstruct", str(clip), "--weights",
            str(REPO / "monst3r_jax" / "assets" / "small_model"), "--output", str(out), "--size", "224",
            "--solver", "adam", "--niter", str(niter), "--log-json", "--masks", str(clip.parent / "masks")]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     events, t0 = [], time.monotonic()
     for line in proc.stdout:  # blocks until the next event line
         try:
@@ -70,7 +78,12 @@ def interrupt_once(clip: pathlib.Path, out: pathlib.Path, fraction: float = 0.5,
     time.sleep(fraction * chunk)
     t_sig = time.monotonic()
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=600)
+    try:
+        _, err = proc.communicate(timeout=hang_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        _, err = proc.communicate(timeout=60)
+        print(f"HANG: still running {hang_s:.0f} s after SIGINT; its stacks:\n{err[-6000:]}", flush=True)
     latency = time.monotonic() - t_sig
     lines = err.strip().splitlines()
     return {"latency_s": latency, "chunk_s": chunk, "returncode": proc.returncode,

@@ -18,6 +18,12 @@ from monst3r_jax.outputs import MARKER, Reconstruction, write_output_folder
 REPO = Path(__file__).resolve().parents[2]
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT to its default, so Python installs its KeyboardInterrupt handler even
+    when this process was started with SIGINT ignored (a shell's background job)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _previous_output(out: Path) -> None:
     n, h, w = 3, 16, 16
     k = np.tile(np.array([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]), (n, 1, 1))
@@ -42,7 +48,8 @@ def test_sigint_while_writing_leaves_a_complete_folder_and_no_temporary(tmp_path
     cmd = [sys.executable, "-m", "monst3r_jax.cli", "reconstruct", str(clip), "--weights",
            str(REPO / "monst3r_jax" / "assets" / "small_model"), "--output", str(out), "--size", "224",
            "--overwrite", "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     seen = False
     t0 = time.monotonic()
     while proc.poll() is None and time.monotonic() - t0 < 300:
@@ -78,7 +85,8 @@ def test_sigint_during_the_adam_solve_exits_130_and_leaves_nothing(tmp_path):
     cmd = [sys.executable, "-m", "monst3r_jax.cli", "reconstruct", str(clip), "--weights",
            str(REPO / "monst3r_jax" / "assets" / "small_model"), "--output", str(tmp_path / "out"), "--size", "224",
            "--solver", "adam", "--niter", "100000", "--log-json", "--masks", str(tmp_path / "masks")]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     try:
         seen = []
         for line in proc.stdout:
