@@ -70,7 +70,7 @@ import numpy as np
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.kinks import nonsmooth_margins  # noqa: F401  (part of this module's API)
-from monst3r_jax.align.lm import LMConfig, LMSolver, lm_hold
+from monst3r_jax.align.lm import LMConfig, LMSolver, lm_config, lm_hold
 from monst3r_jax.align.lm_blocks import n_cams, retract
 from monst3r_jax.align.objective import AlignData, flow_enabled, objective
 from monst3r_jax.align.params import AlignParams
@@ -334,6 +334,8 @@ def aligned_params(params0: AlignParams, data: AlignData, cfg: AlignConfig, lm: 
     if hold is None:
         hold = Hold.frames(params0.poses.shape[0], frozen=frozen_frames, focal=freeze_focal,
                            name="aligned_params: frozen_frames")
+    # the objective the LM minimises (its temporal weight), applied once here: the solve below gets it as is
+    cfg, lm = lm_config(cfg, params0.poses.shape[0], lm), dataclasses.replace(lm, temporal_ref_frames=None)
     spec = _Spec(cfg=cfg, with_flow=_with_flow(data, cfg, lm.with_flow, "aligned_params"),
                  hold=lm_hold(params0, cfg, lm, hold), opts=opts)
     ss = _SolveSpec(spec=spec, lm=lm, box=_InfoBox())

@@ -93,6 +93,12 @@ class LMConfig:
     # inexact-Newton step with the exact gradient, back-substitution and model decrease; 1 = the exact GN step):
     # a faster step, the same iterations and accuracy at 2 (`benchmarks/align_e2e.py --solver lm`)
     hessian_stride: int = 2
+    # clips longer than this many frames: the temporal weight scaled by (ref - 1) / (N - 1) (`lm_config`). The
+    # official alignment and flow terms are means over all edges, the temporal term a sum over the N - 1 steps,
+    # so its pull per frame grows with N; at 64 frames it shortens the weakly held end steps of the path and bends
+    # the depth scale along the clip (hall_walk64: ATE 0.1343 -> see BENCHMARKS, `benchmarks/align_e2e.py`).
+    # 24 = the clip length every other default was chosen and validated at; None: the official weight at any N
+    temporal_ref_frames: int | None = 24
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +148,15 @@ def _step(params, data, tab: Tables, lam, held: Held, eps, gated, kept, kernel: 
     trial = trial._replace(focals=jnp.where(held.camera[6 * n], params.focals, trial.focals))
     return trial, pred / data.area, value / data.area, jnp.sqrt(jnp.sum(dc * dc)), jnp.max(jnp.abs(dl)), \
         _all_finite(trial)
+
+
+def lm_config(cfg: AlignConfig, n_frames: int, lm: LMConfig) -> AlignConfig:
+    """The objective's configuration the LM minimises for an ``n_frames`` clip: ``cfg`` with the temporal weight
+    scaled by min(1, (ref - 1) / (n_frames - 1)), ref = ``lm.temporal_ref_frames`` (``cfg`` itself when None)."""
+    ref = lm.temporal_ref_frames
+    if ref is None or n_frames <= ref or cfg.temporal_smoothing_weight == 0:
+        return cfg
+    return cfg.replace(temporal_smoothing_weight=cfg.temporal_smoothing_weight * (ref - 1) / (n_frames - 1))
 
 
 def lm_hold(params: AlignParams, cfg: AlignConfig, lm: LMConfig, hold: Hold | None = None) -> Hold:
@@ -257,7 +272,8 @@ class LMSolver:
         (more damping), and a start with a non-finite objective or only non-finite trials stops with
         ``Stop.NON_FINITE`` at the last finite iterate. ``callback(it, params, row)``: after every iteration
         with the current (accepted) parameters and that iteration's history row (dict)."""
-        data, cfg = problem.data, problem.cfg
+        data = problem.data
+        cfg = lm_config(problem.cfg, params0.poses.shape[0], self.lm)
         with_flow = _check(params0, data, cfg, self.lm)
         hold = lm_hold(params0, cfg, self.lm, hold)
         max_iters = self.lm.max_iters if self.max_iters is None else int(self.max_iters)
