@@ -95,9 +95,10 @@ class LMConfig:
     hessian_stride: int = 2
     # clips longer than this many frames: the temporal weight scaled by (ref - 1) / (N - 1) (`lm_config`). The
     # official alignment and flow terms are means over all edges, the temporal term a sum over the N - 1 steps,
-    # so its pull per frame grows with N; at 64 frames it shortens the weakly held end steps of the path and bends
-    # the depth scale along the clip (hall_walk64: ATE 0.1343 -> see BENCHMARKS, `benchmarks/align_e2e.py`).
-    # 24 = the clip length every other default was chosen and validated at; None: the official weight at any N
+    # so its pull per frame grows with N: at 64 frames it shrinks the weakly held end steps of the path (the
+    # depths absorb a forward move) and bends the depth scale along the clip (hall_walk64: ATE 0.134 -> 0.108,
+    # AbsRel 0.022 -> 0.014, `benchmarks/align_e2e.py --scenes hall_walk64`). 24 = the clip length every
+    # other default was chosen and validated at (clips up to it are unchanged); None: the official weight
     temporal_ref_frames: int | None = 24
 
 
