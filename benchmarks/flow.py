@@ -5,17 +5,25 @@
     python benchmarks/flow.py --demo-graph 65 --demo-flows 24   # the 65-frame demo graph's flow stage, reduced
     python benchmarks/flow.py --dtype bfloat16                  # the bfloat16 compute option
 
-Each configuration runs in a fresh subprocess (so the peak RSS is its own): the model is loaded from an orbax
-folder written once with ``save_flow_model`` (random init via ``init_flow_model``; the values do not change the
-cost) under ``--cache`` (default ``$XDG_CACHE_HOME/monst3r_jax/bench_flow``), jitted, called once (the first call:
+Each configuration runs in a fresh subprocess (so the peak RSS is its own): the model is loaded with
+``load_flow_model`` from a checkpoint written once under ``--cache`` (default
+``$XDG_CACHE_HOME/monst3r_jax/bench_flow``; random init via ``init_flow_model``, the values do not change the
+cost): ``--layout hf`` (default) a Hugging Face folder (``model.safetensors``, the layout SEA-RAFT's weights are
+published in), ``--layout orbax`` an orbax folder of ``save_flow_model``. Then jitted and compiled ahead
+(``lower().compile()``, then ``utils.release_memory()``, as ``RAFTFlow`` does), called once (the first call:
 trace + compile + run), then ``--runs`` timed calls. Reported: first call, the timed calls, median seconds per
 call and per flow (call / batch), peak RSS (``ru_maxrss``, the whole process), next to the official PyTorch
 figures of ``../shared/fixtures/flow/README.md`` §5 (CPU, 2 threads, taken at load 7-9 on the shared 2-core
 machine: compare runs made under similar load, or say which is quieter). JAX picks the device (CPU, or a GPU
 when one is visible); the device is printed.
 
+The RSS after the imports, the load and the compile and XLA's own count of the program's temporaries
+(``memory_analysis()``) are printed too, to show where the memory goes.
+
 ``--demo-graph N``: the flow stage of ``reconstruct`` on N frames (swinstride-5, symmetrised: 65 frames ->
-~600 edges, both directions), through ``RAFTFlow`` (each distinct directed pair once, batches of ``--batch``).
+~600 edges, both directions), through ``make_flow_backend`` as the pipeline builds it (``RAFTFlow``, each
+distinct directed pair once, batches of ``--batch``, default the pipeline's 12; float16 flows).
+On a GPU the whole graph: ``python benchmarks/flow.py --demo-graph 65 --demo-flows 0 --models sea_raft_m``.
 ``--demo-flows K`` runs only the first K distinct directed flows (a whole run takes hours on 2 CPU cores) and
 extrapolates: total = first batch (with its compile) + per-flow time of the later batches x the remaining flows;
 the printout says which numbers are measured and which are extrapolated.
@@ -45,19 +53,48 @@ OFFICIAL = {  # fixture README §5: torch 2.13 CPU, 2 threads, 288x512, 20 iters
 TARGET = "per flow <= 0.7x official, first call < 60 s, peak RSS <= official"
 
 
+_CHILD_ENV = dict(os.environ)  # the children see the device as the caller did (the parent runs on the CPU)
+
+
 def _peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def checkpoint(variant: str, cache: Path) -> Path:
-    """Orbax folder of a random-init real-size network (written once)."""
+def _device_peak_mib() -> float | None:
+    """Peak bytes in use on the device (GPU/TPU; None on the CPU, where the RSS is the number)."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats["peak_bytes_in_use"] / 2**20 if "peak_bytes_in_use" in stats else None
+
+
+def checkpoint(variant: str, cache: Path, layout: str = "hf") -> Path:
+    """A random-init real-size network (written once): an HF folder (``model.safetensors``, torch names, the
+    shortcut-norm aliases dropped as ``save_pretrained`` does) or an orbax folder."""
     from monst3r_jax.flow import flow_variant, init_flow_model, save_flow_model
 
-    folder = cache / variant
-    if not (folder / "flow_config.json").is_file():
-        model, variables = init_flow_model(flow_variant(variant), seed=0)
-        save_flow_model(folder, model, variables, overwrite=True)
+    if layout == "orbax":
+        folder = cache / variant
+        if not (folder / "flow_config.json").is_file():
+            save_flow_model(folder, *init_flow_model(flow_variant(variant), seed=0), overwrite=True)
+        return folder
+    from safetensors.numpy import save_file
+
+    from monst3r_jax.flow.flow_load import torch_state_dict
+
+    folder = cache / f"{variant}-hf"
+    if not (folder / "model.safetensors").is_file():
+        sd = torch_state_dict(*init_flow_model(flow_variant(variant), seed=0), aliases=False)
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / "model.safetensors.tmp"
+        save_file(sd, str(tmp))
+        tmp.replace(folder / "model.safetensors")
     return folder
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024
 
 
 def _frames(n: int, h: int, w: int, seed: int = 0):
@@ -76,13 +113,18 @@ def child_single(a) -> dict:
     import numpy as np
 
     from monst3r_jax.flow import load_flow_model
+    from monst3r_jax.utils import release_memory
 
-    model, variables = load_flow_model(a.ckpt, dtype=a.dtype)
     imgs = _frames(2, a.height, a.width).astype(np.float32)
+    rss = {"imports": _rss_mib()}
+    model, variables = load_flow_model(a.ckpt, dtype=a.dtype)
+    rss["load"] = _rss_mib()
     x1 = jax.device_put(np.repeat(imgs[:1], a.batch, 0))
     x2 = jax.device_put(np.repeat(imgs[1:], a.batch, 0))
-    fn = jax.jit(lambda v, p, q: model.apply(v, p, q, iters=a.iters))
     t = time.perf_counter()
+    fn = jax.jit(lambda v, p, q: model.apply(v, p, q, iters=a.iters)).lower(variables, x1, x2).compile()
+    release_memory()
+    rss["compile"] = _rss_mib()
     out = np.asarray(fn(variables, x1, x2))
     first = time.perf_counter() - t
     runs = []
@@ -90,8 +132,10 @@ def child_single(a) -> dict:
         t = time.perf_counter()
         np.asarray(fn(variables, x1, x2))
         runs.append(time.perf_counter() - t)
+    temp = fn.memory_analysis().temp_size_in_bytes / 2**20 if fn.memory_analysis() is not None else float("nan")
     return dict(first_s=first, runs_s=runs, finite=bool(np.isfinite(out).all()), max_abs=float(np.abs(out).max()),
-                peak_mib=_peak_mib(), device=str(jax.devices()[0]))
+                peak_mib=_peak_mib(), device=str(jax.devices()[0]), rss=rss, temp_mib=temp,
+                device_peak_mib=_device_peak_mib())
 
 
 def child_demo(a) -> dict:
@@ -99,15 +143,16 @@ def child_demo(a) -> dict:
     import numpy as np
 
     from monst3r_jax.align.graph import make_pairs
-    from monst3r_jax.flow import RAFTFlow, load_flow_model
+    from monst3r_jax.flow.choice import make_flow_backend
 
-    model, variables = load_flow_model(a.ckpt, dtype=a.dtype)
     images = _frames(a.demo_graph, a.height, a.width)
     edges = np.asarray(make_pairs(a.demo_graph, "swinstride-5-noncyclic", symmetrize=True))
     fwd = edges[edges[:, 0] < edges[:, 1]]  # the reverse of each is edge e + E/2: 2 distinct flows per row
     n = len(fwd) if a.demo_flows <= 0 else max(1, min(len(fwd), a.demo_flows // 2))
     sub = fwd[:n]
-    backend = RAFTFlow(model, variables, iters=a.iters, batch_size=a.batch, progress=False, name=a.model)
+    name = "sea-raft" if a.model.startswith("sea_raft") else "raft"
+    backend = make_flow_backend(name, a.ckpt, batch_size=a.batch, progress=False, dtype=a.dtype)
+    backend.iters = a.iters
     t = time.perf_counter()
     backend(images, sub[: max(1, a.batch // 2)])  # one batch, its compile included
     first = time.perf_counter() - t
@@ -118,11 +163,11 @@ def child_demo(a) -> dict:
     return dict(edges=len(edges), distinct_flows=2 * len(fwd), flows_run=2 * n, first_s=first, wall_s=wall,
                 per_flow_s=wall / (2 * n), out_mib_run=out_mib, out_mib_full=out_mib * len(fwd) / n,
                 finite=bool(np.isfinite(fij).all() and np.isfinite(fji).all()), peak_mib=_peak_mib(),
-                device=str(jax.devices()[0]))
+                device=str(jax.devices()[0]), device_peak_mib=_device_peak_mib())
 
 
 def _run_child(args, extra: list[str]) -> dict:
-    env = {**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH") or str(HERE.parent)}
+    env = {**_CHILD_ENV, "PYTHONPATH": _CHILD_ENV.get("PYTHONPATH") or str(HERE.parent)}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", *extra,
            "--height", str(args.height), "--width", str(args.width), "--iters", str(args.iters),
            "--runs", str(args.runs), "--dtype", args.dtype]
@@ -142,7 +187,9 @@ def _load() -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", default="sea_raft_m,raft_v1")
-    ap.add_argument("--batch", default="1", help="comma-separated batch sizes (pairs per call)")
+    ap.add_argument("--batch", default=None,
+                    help="comma-separated batch sizes (pairs per call); default 1, with --demo-graph the pipeline's 12")
+    ap.add_argument("--layout", default="hf", choices=("hf", "orbax"), help="checkpoint the children load")
     ap.add_argument("--height", type=int, default=288)
     ap.add_argument("--width", type=int, default=512)
     ap.add_argument("--iters", type=int, default=20)
@@ -160,10 +207,12 @@ def main(argv=None) -> int:
             a.demo_graph, a.demo_flows = int(a.child[4]), int(a.child[5])
         print(json.dumps(child_demo(a) if kind == "demo" else child_single(a)))
         return 0
+    os.environ["JAX_PLATFORMS"] = "cpu"  # writing the checkpoints must not claim the GPU the children measure on
     models = a.models.split(",")
-    batches = [int(b) for b in a.batch.split(",")]
-    ckpts = {m: checkpoint(m, a.cache) for m in models}
-    print(f"flow benchmark: {a.height}x{a.width}, {a.iters} iters, {a.dtype}; load average {_load()}")
+    batches = [int(b) for b in (a.batch or ("12" if a.demo_graph else "1")).split(",")]
+    ckpts = {m: checkpoint(m, a.cache, a.layout) for m in models}
+    print(f"flow benchmark: {a.height}x{a.width}, {a.iters} iters, {a.dtype}, {a.layout} checkpoint; "
+          f"load average {_load()}")
     if a.demo_graph:
         return _demo(a, models, batches, ckpts)
     print("| model | batch | device | first call (s) | timed calls (s) | median s/call | median s/flow | "
@@ -178,6 +227,9 @@ def main(argv=None) -> int:
             print(f"| {m} | {b} | {r['device']} | {r['first_s']:.1f} | {', '.join(f'{x:.2f}' for x in r['runs_s'])} "
                   f"| {med:.2f} | {med / b:.2f} | {off.get('per_flow_s', '-')} | {ratio} | {r['peak_mib']:.0f} | "
                   f"{off.get('peak_mib', '-')} | {_load()} |" + ("" if r["finite"] else " NON-FINITE"), flush=True)
+        dev = "" if r["device_peak_mib"] is None else f"; device peak {r['device_peak_mib']:.0f} MiB"
+        print("  RSS (MiB) after " + ", ".join(f"{k} {v:.0f}" for k, v in r["rss"].items())
+              + f"; XLA temporaries {r['temp_mib']:.0f} MiB{dev}", flush=True)
     print(f"official: fixture README §5 (first call {OFFICIAL[('sea_raft_m', 1)]['first_s']} / "
           f"{OFFICIAL[('raft_v1', 1)]['first_s']} s at batch 1). Targets: {TARGET}.")
     return 0
@@ -185,8 +237,9 @@ def main(argv=None) -> int:
 
 def _demo(a, models, batches, ckpts) -> int:
     print("| model | batch | device | edges | distinct flows | flows run | first batch (s) | wall of those (s) | "
-          "s/flow | extrapolated total (s) | peak RSS (MiB) | extrapolated peak (MiB) | load avg after |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "s/flow | extrapolated total (s) | peak RSS (MiB) | peak less the flows (MiB) | extrapolated peak (MiB) "
+          "| load avg after |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m in models:
         for b in batches:
             r = _run_child(a, ["demo", m, str(ckpts[m]), str(b), str(a.demo_graph), str(a.demo_flows)])
@@ -194,7 +247,9 @@ def _demo(a, models, batches, ckpts) -> int:
             peak = r["peak_mib"] + r["out_mib_full"] - r["out_mib_run"]
             print(f"| {m} | {b} | {r['device']} | {r['edges']} | {r['distinct_flows']} | {r['flows_run']} | "
                   f"{r['first_s']:.1f} | {r['wall_s']:.1f} | {r['per_flow_s']:.2f} | {total:.0f} | "
-                  f"{r['peak_mib']:.0f} | {peak:.0f} | {_load()} |" + ("" if r["finite"] else " NON-FINITE"),
+                  f"{r['peak_mib']:.0f} | {r['peak_mib'] - r['out_mib_run']:.0f} | {peak:.0f} | {_load()} |"
+                  + ("" if r["finite"] else " NON-FINITE")
+                  + ("" if r["device_peak_mib"] is None else f" device peak {r['device_peak_mib']:.0f} MiB"),
                   flush=True)
     print("measured: first batch (compile + one batch), wall and s/flow of the reduced run (warm). Extrapolated: "
           "total = first batch + s/flow x every distinct directed flow (RAFTFlow computes each once; the official "

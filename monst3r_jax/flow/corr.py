@@ -45,10 +45,11 @@ def avg_pool2(x: jax.Array, axes: tuple[int, int]) -> jax.Array:
 def correlation(fmap1: jax.Array, fmap2: jax.Array) -> jax.Array:
     """(B, h, w, C) x (B, h2, w2, C) -> (B, h*w, h2, w2): dot products / sqrt(C), float32."""
     B, h, w, C = fmap1.shape
-    f1 = fmap1.astype(jnp.float32).reshape(B, h * w, C)
+    # 1/sqrt(C) on fmap1 (fused into the operand), not on the product: dividing the volume costs a second
+    # volume-sized buffer (20 MiB per pair at 288x512); exact when C is a power of 4 (256 in the released nets)
+    f1 = (fmap1.astype(jnp.float32) / jnp.sqrt(jnp.float32(C))).reshape(B, h * w, C)
     f2 = fmap2.astype(jnp.float32)
-    corr = jnp.einsum("bpc,byxc->bpyx", f1, f2, precision=_HI)
-    return corr / jnp.sqrt(jnp.float32(C))
+    return jnp.einsum("bpc,byxc->bpyx", f1, f2, precision=_HI)
 
 
 def corr_pyramid_pooled(fmap1: jax.Array, fmap2: jax.Array, levels: int) -> list[jax.Array]:

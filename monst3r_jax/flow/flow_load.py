@@ -33,7 +33,8 @@ from monst3r_jax.flow.flow_params import (
     variables_from_state_dict,
 )
 from monst3r_jax.io.orbax_tree import restore_checked
-from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file
+from monst3r_jax.io.torch_pickle import CheckpointError, load_torch_file, release_pages
+from monst3r_jax.utils import release_memory, to_device_shared
 
 __all__ = ["CheckpointError", "build_flow_model", "init_flow_model", "load_flow_model", "save_flow_model",
            "infer_flow_config", "is_flow_checkpoint", "read_flow_state_dict", "torch_state_dict",
@@ -48,8 +49,11 @@ def _strip_prefix(sd: dict) -> dict:
     return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in sd.items()}
 
 
-def read_flow_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """A ``.pth`` / ``.safetensors`` file or an HF folder -> torch-named arrays, ``module.`` stripped."""
+def read_flow_state_dict(path: str | os.PathLike, mmap: bool = False) -> dict[str, np.ndarray]:
+    """A ``.pth`` / ``.safetensors`` file or an HF folder -> torch-named arrays, ``module.`` stripped.
+
+    ``mmap=True``: a ``.pth``'s tensors are read-only views of a memory map of the file
+    (``torch_pickle.load_torch_file``); drop their pages with ``torch_pickle.release_pages`` once copied."""
     from monst3r_jax.io import hf
 
     p = Path(path)
@@ -59,7 +63,7 @@ def read_flow_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
         return _strip_prefix(hf.read_safetensors(p / hf.WEIGHTS_NAME))
     if p.suffix == ".safetensors":
         return _strip_prefix(hf.read_safetensors(p))
-    obj = load_torch_file(p)
+    obj = load_torch_file(p, mmap=mmap)
     if isinstance(obj, dict) and len(obj) <= 8 and any(isinstance(obj.get(k), dict) for k in ("state_dict", "model")):
         obj = next(obj[k] for k in ("state_dict", "model") if isinstance(obj.get(k), dict))
     if not isinstance(obj, dict) or not obj:
@@ -163,7 +167,7 @@ def load_flow_model(source: str | os.PathLike, dtype: str = "float32", config: A
     if p.is_dir() and (p / CONFIG_FILE).is_file():
         model, variables = _load_orbax(p, dtype)
     else:
-        sd = read_flow_state_dict(p)
+        sd = read_flow_state_dict(p, mmap=True)
         cfg = infer_flow_config(sd, str(p))
         args, where = _sidecar_config(p)
         if config is not None:
@@ -180,7 +184,12 @@ def load_flow_model(source: str | os.PathLike, dtype: str = "float32", config: A
         except ValueError as e:
             raise CheckpointError(f"{p}: {e}") from None
         variables = variables_from_state_dict(model, sd, str(p))
-    return model, jax.device_put(variables)
+        for a in sd.values():
+            release_pages(a)
+        del sd
+        variables = jax.tree.map(to_device_shared, variables)  # on the CPU the device arrays are these buffers
+    release_memory()  # the reader's and converter's freed buffers (~1x the weights) back to the OS
+    return model, variables
 
 
 # ----------------------------------------------------------------------------------------------- orbax

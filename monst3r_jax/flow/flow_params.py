@@ -17,6 +17,7 @@ import numpy as np
 
 from monst3r_jax.flow.flow_config import FlowConfig, RaftV1Config, SeaRaftConfig
 from monst3r_jax.io.torch_pickle import CheckpointError
+from monst3r_jax.utils import aligned_empty
 
 __all__ = ["abstract_variables", "build_flow_model", "init_flow_model", "torch_spec", "torch_state_dict",
            "variables_from_state_dict"]
@@ -185,5 +186,7 @@ def variables_from_state_dict(model, state_dict: dict[str, np.ndarray], source: 
         node = variables.setdefault(coll, {})
         for p in path[:-1]:
             node = node.setdefault(p, {})
-        node[path[-1]] = np.ascontiguousarray(_to_flax(w.astype(np.float32)))
+        leaf = aligned_empty(_to_flax(w).shape, np.float32)  # one copy, in Flax layout (see utils.aligned_empty)
+        leaf[...] = _to_flax(w)
+        node[path[-1]] = leaf
     return variables

@@ -12,11 +12,28 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-__all__ = ["conv", "DepthwiseConv", "norm_layer", "ResidualBlock", "BottleneckBlock", "instance_norm", "compute_dtype"]
+__all__ = ["conv", "DepthwiseConv", "norm_layer", "ResidualBlock", "BottleneckBlock", "instance_norm", "compute_dtype",
+           "map_batch"]
 
 
 def compute_dtype(name: str) -> Any:
     return jnp.bfloat16 if name == "bfloat16" else jnp.float32
+
+
+def map_batch(body, module: nn.Module, *xs: jax.Array) -> Any:
+    """``body(module, *slices)`` on one batch element after the other (``nn.scan`` over axis 0), stacked.
+
+    ``xs[k]`` (N, ...) -> ``body`` sees (1, ...) slices and returns a pytree of (1, ...) arrays -> (N, ...).
+    For the encoders: run on the whole batch, XLA overlaps the images' full-resolution activations (the
+    biggest buffers of the network); a loop holds one image's at a time. Eval-mode BatchNorm and per-sample
+    instance norm make it the batched result."""
+
+    def step(mdl, carry, sl):
+        return carry, body(mdl, *[s[None] for s in sl])
+
+    scan = nn.scan(step, variable_broadcast=["params", "batch_stats"], split_rngs={"params": False})
+    _, ys = scan(module, (), xs)
+    return jax.tree.map(lambda y: y.reshape(y.shape[:1] + y.shape[2:]), ys)
 
 
 def conv(features: int, k: int | tuple[int, int], stride: int = 1, pad: int | tuple[int, int] | None = None,

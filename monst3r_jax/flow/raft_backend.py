@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from monst3r_jax.flow.base import check_flow_inputs
 from monst3r_jax.jit import data_parallel_jit
-from monst3r_jax.utils import aligned_empty
+from monst3r_jax.utils import aligned_empty, release_memory
 
 __all__ = ["RAFTFlow", "directed_tasks"]
 
@@ -56,6 +56,20 @@ def _program(model: Any, iters: int, float16: bool, ndev: int):
         return flow.astype(jnp.float16) if float16 else flow
 
     return data_parallel_jit(fwd, ndev, 2)
+
+
+@functools.lru_cache(maxsize=16)
+def _executable(model: Any, iters: int, float16: bool, ndev: int, bs: int, H: int, W: int, tree: Any, leaves: tuple):
+    """The compiled program for ``bs`` pairs of (H, W) frames (``tree`` / ``leaves``: the variables' structure
+    and (shape, dtype)s). Compiled ahead of the first batch so that the compiler's freed working memory is
+    handed back to the OS before the batches run (`utils.release_memory`): XLA:CPU frees ~150 MB after
+    compiling SEA-RAFT, which glibc keeps otherwise, under the run's own peak (`python benchmarks/flow.py`)."""
+    fn, data_sh, repl_sh = _program(model, iters, float16, ndev)
+    variables = jax.tree.unflatten(tree, [jax.ShapeDtypeStruct(s, d, sharding=repl_sh) for s, d in leaves])
+    img = jax.ShapeDtypeStruct((bs, H, W, 3), jnp.uint8, sharding=data_sh)
+    exe = fn.lower(variables, img, img).compile()
+    release_memory()
+    return exe
 
 
 class RAFTFlow:
@@ -91,10 +105,13 @@ class RAFTFlow:
         tasks, slot = directed_tasks(edges)
         ndev = jax.local_device_count()
         bs = max(ndev, math.ceil(min(self.batch_size, len(tasks)) / ndev) * ndev)
-        fn, data_sh, repl_sh = _program(self.model, self.iters, self.float16, ndev)
+        _, data_sh, repl_sh = _program(self.model, self.iters, self.float16, ndev)
         put_repl = (lambda x: jax.device_put(x, repl_sh)) if repl_sh is not None else jnp.asarray
         put_data = (lambda x: jax.device_put(x, data_sh)) if data_sh is not None else jnp.asarray
         variables = put_repl(self.variables) if repl_sh is not None else self.variables
+        leaves, tree = jax.tree.flatten(variables)
+        fn = _executable(self.model, self.iters, self.float16, ndev, bs, H, W, tree,
+                         tuple((tuple(np.shape(a)), np.dtype(a.dtype)) for a in leaves))
         rows_of = np.argsort(slot, kind="stable")  # output rows grouped by task
         bounds = np.searchsorted(slot[rows_of], np.arange(len(tasks) + 1))
 

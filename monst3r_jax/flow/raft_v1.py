@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from monst3r_jax.flow.corr import coords_grid, corr_pyramid_pooled, lookup
 from monst3r_jax.flow.flow_config import RaftV1Config
-from monst3r_jax.flow.layers import BottleneckBlock, ResidualBlock, compute_dtype, conv, norm_layer
+from monst3r_jax.flow.layers import BottleneckBlock, ResidualBlock, compute_dtype, conv, map_batch, norm_layer
 from monst3r_jax.flow.upsample import bilinear_upsample8, check_pair, convex_upsample, pad_sintel, sintel_pad, unpad
 
 __all__ = ["RAFTv1", "BasicEncoder", "SmallEncoder"]
@@ -157,10 +157,11 @@ class RAFTv1(nn.Module):
         p1 = pad_sintel(jnp.asarray(image1, jnp.float32), pad)
         p2 = pad_sintel(jnp.asarray(image2, jnp.float32), pad)
         x1, x2 = 2.0 * (p1 / 255.0) - 1.0, 2.0 * (p2 / 255.0) - 1.0
-        fmaps = self.fnet(jnp.concatenate([x1, x2], 0)).astype(jnp.float32)
+        # image by image (`layers.map_batch`): batched, XLA overlaps the images' 1/2-resolution activations
+        fmaps = map_batch(lambda mdl, x: mdl.fnet(x), self, jnp.concatenate([x1, x2], 0)).astype(jnp.float32)
         fmap1, fmap2 = fmaps[:B], fmaps[B:]
         pyramid = corr_pyramid_pooled(fmap1, fmap2, c.corr_levels)
-        cnet_out = self.cnet(x1)
+        cnet_out = map_batch(lambda mdl, x: mdl.cnet(x), self, x1)
         net, inp = cnet_out[..., :c.hidden_dim], cnet_out[..., c.hidden_dim:]
         net, inp = jnp.tanh(net), nn.relu(inp)
         h, w = fmap1.shape[1:3]

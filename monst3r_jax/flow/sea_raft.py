@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from monst3r_jax.flow.corr import coords_grid, corr_pyramid_halved, lookup
 from monst3r_jax.flow.flow_config import SeaRaftConfig
-from monst3r_jax.flow.layers import DepthwiseConv, ResidualBlock, compute_dtype, conv
+from monst3r_jax.flow.layers import DepthwiseConv, ResidualBlock, compute_dtype, conv, map_batch
 from monst3r_jax.flow.upsample import check_pair, convex_upsample, pad_sintel, sintel_pad, unpad
 
 __all__ = ["SEARAFT", "ResNetFPN"]
@@ -143,12 +143,17 @@ class SEARAFT(nn.Module):
         return 0.25 * self.upsample_weight_2(nn.relu(self.upsample_weight_0(net))).astype(jnp.float32)
 
     def encode(self, x1, x2):
-        """Normalised padded images (B, H, W, 3) -> cnet output, net, context (B, h, w, .) and fmap1, fmap2."""
+        """Normalised padded images (B, H, W, 3) -> cnet output, net, context (B, h, w, .) and fmap1, fmap2.
+
+        Both encoders run image by image (`layers.map_batch`): batched, XLA keeps the 1/2-resolution
+        activations of every image alive at once (peak temporaries at 288x512, one pair: 128 MiB -> 77 MiB;
+        ``jax.jit(...).lower(...).compile().memory_analysis()``)."""
         B = x1.shape[0]
-        cnet_out = self.cnet(jnp.concatenate([x1, x2], -1))
+        fmaps = map_batch(lambda mdl, x: mdl.fnet(x), self, jnp.concatenate([x1, x2], 0))
+        cnet_out = map_batch(lambda mdl, a, b: mdl.cnet(jnp.concatenate([a, b], -1)), self, x1, x2)
+        fmap1, fmap2 = fmaps[:B], fmaps[B:]
         net, context = jnp.split(self.init_conv(cnet_out), 2, axis=-1)
-        fmaps = self.fnet(jnp.concatenate([x1, x2], 0))  # BatchNorm in eval mode: one batch is exact
-        return {"cnet_out": cnet_out, "net_init": net, "context": context, "fmap1": fmaps[:B], "fmap2": fmaps[B:]}
+        return {"cnet_out": cnet_out, "net_init": net, "context": context, "fmap1": fmap1, "fmap2": fmap2}
 
     def __call__(self, image1, image2, iters: int | None = None, return_intermediates: bool = False):
         c = self.config

@@ -128,10 +128,11 @@ def test_backend_equals_per_pair_on_tiny_sea_raft(shared):
 
 def test_one_compile_per_image_and_batch_size():
     # clips of different lengths (and edge counts) with the same frame size share one program
-    from monst3r_jax.flow.raft_backend import _program
+    from monst3r_jax.flow.raft_backend import _executable
 
     images, model, variables = _setup(n=5)
+    _executable.cache_clear()
     backend = RAFTFlow(model, variables, iters=2, batch_size=2, progress=False)
     backend(images, np.array([[0, 1], [2, 4], [3, 4]]))
     backend(images[:3], np.array([[0, 2]]))
-    assert _program(model, 2, False, jax.local_device_count())[0]._cache_size() == 1
+    assert _executable.cache_info().currsize == 1 and _executable.cache_info().hits == 1
