@@ -162,7 +162,9 @@ def child_demo(a) -> dict:
     out_mib = (fij.nbytes + fji.nbytes) / 2**20
     return dict(edges=len(edges), distinct_flows=2 * len(fwd), flows_run=2 * n, first_s=first, wall_s=wall,
                 per_flow_s=wall / (2 * n), out_mib_run=out_mib, out_mib_full=out_mib * len(fwd) / n,
-                finite=bool(np.isfinite(fij).all() and np.isfinite(fji).all()), peak_mib=_peak_mib(),
+                finite=bool(np.isfinite(fij).all() and np.isfinite(fji).all()),
+                max_abs=float(max(np.abs(f[np.isfinite(f)]).max(initial=0) for f in (fij, fji))),
+                nonfinite=int(sum((~np.isfinite(f)).sum() for f in (fij, fji))), peak_mib=_peak_mib(),
                 device=str(jax.devices()[0]), device_peak_mib=_device_peak_mib())
 
 
@@ -248,12 +250,13 @@ def _demo(a, models, batches, ckpts) -> int:
             print(f"| {m} | {b} | {r['device']} | {r['edges']} | {r['distinct_flows']} | {r['flows_run']} | "
                   f"{r['first_s']:.1f} | {r['wall_s']:.1f} | {r['per_flow_s']:.2f} | {total:.0f} | "
                   f"{r['peak_mib']:.0f} | {r['peak_mib'] - r['out_mib_run']:.0f} | {peak:.0f} | {_load()} |"
-                  + ("" if r["finite"] else " NON-FINITE")
+                  + ("" if r["finite"] else f" {r['nonfinite']} NON-FINITE values (max finite |flow| "
+                     f"{r['max_abs']:.3g}; float16 holds up to 65504)")
                   + ("" if r["device_peak_mib"] is None else f" device peak {r['device_peak_mib']:.0f} MiB"),
                   flush=True)
     print("measured: first batch (compile + one batch), wall and s/flow of the reduced run (warm). Extrapolated: "
           "total = first batch + s/flow x every distinct directed flow (RAFTFlow computes each once; the official "
-          "runs 2 x edges forwards, each flow twice); peak = measured peak + the float32 output arrays of the flows "
+          "runs 2 x edges forwards, each flow twice); peak = measured peak + the output arrays of the flows "
           "not run (the batch part of the memory does not grow with the clip).")
     return 0
 
