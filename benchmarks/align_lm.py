@@ -3,7 +3,7 @@
 
 For each scene: the saved-pairs file (``shared/bench/tools/export_pairs.py --flow``, cached), the official
 MST init from ``official/full.npz`` with pair poses re-fitted by Procrustes and the official self masks
-(both via ``benchmarks/align.py``: ``export``, ``init_params``), then ``solve_lm`` with the demo settings.
+(both via ``benchmarks/align.py``: ``export``, ``init_params``), then the `LMSolver` with the demo settings.
 Prints the final objective (H5's objective, flow on) next to the official final loss, ATE / RPE
 (`eval.pose.pose_metrics`) and AbsRel (`eval.depth.depth_metrics`, median scale 's' and lad2 's&s',
 max_depth 70) next to the official final state, wall time and peak RSS of this process.
@@ -26,10 +26,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from align import BENCH, export, init_params  # noqa: E402
 
 from monst3r_jax.align.config import AlignConfig  # noqa: E402
-from monst3r_jax.align.lm import LMConfig, solve_lm  # noqa: E402
+from monst3r_jax.align.lm import LMConfig, LMSolver  # noqa: E402
 from monst3r_jax.align.objective import make_align_data, objective  # noqa: E402
 from monst3r_jax.align.pairs_io import load_pairs  # noqa: E402
 from monst3r_jax.align.params import cam_to_world, depths, focal_values  # noqa: E402
+from monst3r_jax.align.solution import Problem  # noqa: E402
 from monst3r_jax.eval.depth import depth_metrics  # noqa: E402
 from monst3r_jax.eval.pose import pose_metrics  # noqa: E402
 
@@ -63,18 +64,19 @@ def run_scene(scene: str, args) -> dict:
                   f"absrel_ss {m['absrel_ss']:.5f} t {row['time']:.1f}s", flush=True)
 
     lmc = LMConfig(max_iters=args.iters, lam0=args.lam0, **({"rtol": args.rtol} if args.rtol is not None else {}))
-    p, info = solve_lm(p0, data, cfg, lmc, verbose=args.verbose, callback=cb)
+    sol = LMSolver(lmc, verbose=args.verbose).solve(p0, Problem(data, cfg), callback=cb)
+    p, info = sol.params, sol.history
     jax.block_until_ready(p)
     wall = time.perf_counter() - t0
     final = float(jax.jit(objective, static_argnums=(2, 3))(p, data, cfg, cfg.flow_start_iter)[0])
-    it_t = np.diff(info["time"])
+    it_t = np.diff(info.time)
     ours = _metrics(cam_to_world(p), depths(p), gt)
     official = _metrics(off["final_c2w"], off["final_depth_f16"], gt)
-    return dict(scene=scene, E=pairs.n_edges, iters=len(info["objective"]), accepted=int(info["accepted"].sum()),
-                obj0=info["init_objective"], obj=final, obj_off=float(off["curve_total"][-1]),
+    return dict(scene=scene, E=pairs.n_edges, iters=len(info.objective), accepted=int(info.accepted.sum()),
+                obj0=info.init_objective, obj=final, obj_off=float(off["curve_total"][-1]),
                 focal=float(focal_values(p)[0]), focal_off=float(np.mean(off["final_focals"])),
                 wall_s=wall, s_per_iter=float(np.median(it_t)) if len(it_t) else float("nan"),
-                first_iter_s=float(info["time"][0]), load_s=t_load,
+                first_iter_s=float(info.time[0]), load_s=t_load,
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 **{k: v for k, v in ours.items()}, **{k + "_off": v for k, v in official.items()})
 

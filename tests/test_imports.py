@@ -13,8 +13,7 @@ ALLOWED_CYCLES: set[tuple[str, ...]] = set()  # none: every layer imports one wa
 
 # Late imports outside commands/: (importing module, imported module) -> the reason, one line each.
 LATE_ALLOWED = {
-    # align: the window driver, the flow backend and the clean-up load only when the configuration asks for them
-    ("monst3r_jax.align.api", "monst3r_jax.align.window"): "the window driver loads only for window-wise runs",
+    # align: the mask programs, the flow backend and the clean-up load only when the configuration asks for them
     ("monst3r_jax.align.stages", "monst3r_jax.align.masks"): "the self-mask programs load only when masks are made",
     ("monst3r_jax.align.stages", "monst3r_jax.cleanup"): "the clean-up loads only with clean_depth",
     ("monst3r_jax.align.stages", "monst3r_jax.flow"): "cv2 (DIS flow) loads only when flows must be computed",

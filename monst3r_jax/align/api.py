@@ -1,9 +1,11 @@
 """`global_align(pairs, config)`: pairwise predictions -> poses, intrinsics, depths, masks, points.
 
-Stages (`stages`): optical flow (if the pairs file has none and the flow term is on), static/dynamic masks
-from the pairs, MST initialisation, the solver on the exact official objective, the mask update and the
-re-solve, the finalisation. The whole video is one window of the window plan (`window.window_plan`); long
-videos (``AlignConfig.window_wise``) or a ``preset`` (a previous output's frames) run the window driver.
+One driver over a window plan (`window`): the whole video is the plan of one window [0, 0, N); long videos
+(``AlignConfig.window_wise``) or a ``preset`` (a previous output's frames) are the plan of overlapping
+windows. Its stages, each a function timed by `stages.stage`: prepare (optical flow if the pairs file has
+none and the flow term is on, static/dynamic masks, their SAM2 refinement), initialise (MST, known values,
+preset frames), solve (the solver on the exact official objective, window by window), update the masks and
+re-solve, finalise (world points, clean-up).
 
 Two modes, decided here:
 * ``parity=True`` (with the Adam solver): the official pipeline, quirks included (stale focal in the MST init,
@@ -16,18 +18,19 @@ Two modes, decided here:
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+import contextlib
+import dataclasses
+
 import numpy as np
 
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.known import check_known, preset_known
-from monst3r_jax.align.mst import mst_init
-from monst3r_jax.align.objective import make_align_data
+from monst3r_jax.align.mst import image_confidence, mst_init
 from monst3r_jax.align.pairs_io import PairsData
-from monst3r_jax.align.params import decoded
+from monst3r_jax.align.params import AlignParams, cam_to_world, decoded
 from monst3r_jax.align.progress import reports_progress
 from monst3r_jax.align.result import AlignHistory, AlignResult, Preset
-from monst3r_jax.align.solution import Problem
+from monst3r_jax.align.solution import Problem, Stop
 from monst3r_jax.align.solvers import resolve_solver
 from monst3r_jax.align.stages import (
     final_objective,
@@ -38,25 +41,101 @@ from monst3r_jax.align.stages import (
     run_solver,
     stage,
 )
+from monst3r_jax.align.window import Run, State, check_preset, stitched, window_plan, window_problem, write_back
 from monst3r_jax.utils import release_memory
 
 
-def _update_and_resolve(sol, solver, pairs, data, cfg, kcfg, init_masks, resolve_masks, progress, timings,
-                        hold=None):
-    """The global mask update and (``resolve_masks``) the re-solve from ``sol`` with the new static mask."""
+def _configure(pairs: PairsData, cfg: AlignConfig, solver, parity: bool, lm_iters, preset, known_focal, known_c2w):
+    """Checks before any work -> (config, solver object, plan, known focal (N,) or None, known c2w or None)."""
+    windowed = cfg.window_wise or preset is not None
+    if known_focal is not None or known_c2w is not None:
+        if preset is not None:
+            raise ValueError("known focal / poses cannot be combined with a preset (its frames set the poses and "
+                             "the focal)")
+        known_focal, known_c2w = check_known(pairs.n_frames, known_focal, known_c2w)
+        if known_c2w is not None:  # the held poses fix the scale
+            cfg = cfg.replace(norm_pw_scale=False)
+    solver = resolve_solver(solver if solver is not None else cfg.solver, parity, lm_iters)
+    n = pairs.n_frames
+    if not windowed:
+        return cfg, solver, window_plan(n, max(n, 2), 0.0), known_focal, known_c2w
+    if parity and getattr(solver, "name", None) != "adam":
+        raise ValueError("window-wise parity mode reproduces the official Adam loop: use solver='adam'")
+    if not cfg.shared_focal:
+        raise NotImplementedError("window-wise alignment supports a shared focal only (AlignConfig.shared_focal)")
+    n_prev = check_preset(preset, pairs, cfg.window_size)
+    return cfg, solver, window_plan(n, cfg.window_size, cfg.window_overlap_ratio, n_prev), known_focal, known_c2w
+
+
+def _prepare(pairs, cfg, parity, dynamic_masks, flow_backend, mask_refiner, progress, timings):
+    """Flows, masks and (``mask_refiner``, self masks only) their SAM2 refinement, on the whole clip.
+    -> (pairs, (N, H, W) bool masks, whether they are self masks, SAM2-only masks or None)."""
+    pairs, masks, self_masks = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend, progress,
+                                                      timings)
+    n, (h, w) = pairs.n_frames, pairs.hw
+    if masks.shape != (n, h, w):
+        raise ValueError(f"dynamic_masks must be ({n}, {h}, {w}), got {masks.shape}")
+    sam2_masks = None
+    if mask_refiner is not None and self_masks:
+        with stage(timings, "sam2"):
+            masks, sam2_masks = mask_refiner(pairs.images, masks)
+        release(cfg)
+    return pairs, masks, self_masks, sam2_masks
+
+
+def _initialise(pairs, cfg, parity, init_params, known_focal, known_c2w, timings) -> State:
+    """The MST init (or ``init_params``) with the known values set, as a `State`."""
+    with stage(timings, "init"):
+        p0 = mst_init(pairs, cfg, parity=parity).params if init_params is None else init_params
+        if known_focal is not None or known_c2w is not None:
+            p0 = preset_known(p0, known_focal, known_c2w, cfg.norm_pw_scale)
+        ref = State.of(p0)
+    release(cfg)
+    return ref
+
+
+def _solve_pass(run: Run, start: State, masks, progress: bool, timings: dict, tag: str = "", data=None):
+    """The plan's windows in order from ``start`` -> (state, [Solution per window], [solved params per window],
+    the data of a whole-video window or None). ``data``: the pass before's, reused by a whole-video window."""
+    st = start.copy()
+    sols, kept = [], []
+    for k, (s0, o, e) in enumerate(run.plan):
+        name = f"{tag}window_{k}"
+        with stage(timings, name) if run.windowed else contextlib.nullcontext():
+            params, data, wcfg, hold = window_problem(run, st, k, masks, data)
+            sol = run_solver(run.solver, params, Problem(data, wcfg), hold, progress)
+        sols.append(sol)
+        kept.append(sol.params)
+        write_back(run, st, k, sol.params)
+        if run.windowed:
+            data = None  # a window's data is not used again
+            if progress:
+                print(f"window {k + 1}/{len(run.plan)}: frames [{s0}, {e}), optimised [{o}, {e}), "
+                      f"{sol.params.pw_poses.shape[0]} pairs, {timings[name]:.1f}s", flush=True)
+    return st, sols, kept, data
+
+
+def _update_masks(run: Run, st: State, init_masks, timings: dict) -> np.ndarray:
+    """S_t ∨ the global test at the solution (`stages.global_mask_update`)."""
     # the solver's programs stay loaded for the re-solve (reloading the LM step took 0.6 s): with the
     # confidences shared instead of copied as logs (AlignData) the mask update's programs fit beside them
     release_memory()
     with stage(timings, "mask_update"):
-        c2w, k, _, d = decoded(sol.params)
-        masks = global_mask_update(c2w, k, d, pairs, cfg, init_masks)
-    sols = []
-    if resolve_masks:
-        release_memory()
-        with stage(timings, "resolve"):
-            data = data._replace(static=jnp.asarray(~masks))  # only the static mask changes
-            sols.append(run_solver(solver, sol.params, Problem(data, kcfg), hold, progress))
-    return masks, data, sols
+        c2w, k, _, d = decoded(st.params())
+        return global_mask_update(c2w, k, d, run.pairs, run.cfg, init_masks)
+
+
+def _solution(run: Run, st: State, sols, data, masks, timings: dict):
+    """-> (c2w (N, 4, 4) f64, K (N, 3, 3) f64, depths (N, H, W) f32, losses): the windows stitched and the
+    whole-graph objective evaluated with ``masks`` (those of the last solve), or a whole-video window's
+    parameters and its solver's objective."""
+    if run.windowed:
+        with stage(timings, "evaluate"):
+            return stitched(run, st, masks)
+    params = st.params()
+    losses = final_objective(sols[-1], params, data, run.cfg)
+    c2w, k, _, d = decoded(params)
+    return np.asarray(c2w, np.float64), np.asarray(k, np.float64), np.asarray(d, np.float32), losses
 
 
 @reports_progress
@@ -64,12 +143,14 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
                  dynamic_masks: np.ndarray | None = None, flow_backend=None, lm_iters: int | None = None,
                  progress: bool = True, clean: bool = True, update_masks: bool = True, resolve_masks: bool = True,
                  preset: Preset | None = None, mask_refiner=None, known_focal=None,
-                 known_c2w: np.ndarray | None = None) -> AlignResult:
+                 known_c2w: np.ndarray | None = None, keep_windows: bool = False,
+                 init_params: AlignParams | None = None) -> AlignResult:
     """Run the whole global alignment on saved or freshly computed pairwise predictions.
 
     ``solver``: a solver object (`LMSolver`, `AdamSolver`, ...), a name ('lm', 'adam'), or None for
     ``config.solver`` (None: Adam in parity mode, LM otherwise); ``lm_iters`` caps the LM iterations.
-    ``preset``: a previous output's last frames (`result.Preset`), the first frames of ``pairs``, held.
+    ``config.window_wise``: windows of ``config.window_size`` frames (`window`); ``preset``: a previous
+    output's last frames (`result.Preset`), the first frames of ``pairs``, held (implies the window plan).
 
     Default mode only: when the self masks are computed here (no ``dynamic_masks`` given, none in the pairs
     file) and ``update_masks``, they are updated with the global solution after the solve (given masks are
@@ -77,66 +158,49 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
     static mask (on the three 24-frame bench scenes it lowers both ATE and AbsRel; `benchmarks/align_e2e.py`).
 
     ``mask_refiner`` (e.g. ``monst3r_jax.sam2.refiner.SAM2MaskRefiner``): called as
-    ``mask_refiner(images (N, H, W, 3) uint8, masks (N, H, W) bool) -> (refined, sam2_only)`` on the self masks
-    when they are computed here (the official ``refine_motion_mask_w_sam2``, PIPELINE §5.6 step 5); the solve
-    uses ``refined`` and the result keeps ``sam2_only`` as ``sam2_masks``.
+    ``mask_refiner(images (N, H, W, 3) uint8, masks (N, H, W) bool) -> (refined, sam2_only)`` on the whole clip's
+    self masks when they are computed here, before any window (the official ``refine_motion_mask_w_sam2`` in the
+    optimiser's set-up, PIPELINE §5.6 step 5); the solve uses ``refined`` and the result keeps ``sam2_only`` as
+    ``sam2_masks``.
 
-    Known inputs (`align.known`), preset and held exactly by every solver: ``known_focal`` (a scalar or (N,)
-    pixels at the pairs' resolution; the mean when the focal is shared), ``known_c2w`` (N, 4, 4) camera-to-world
-    poses (then ``norm_pw_scale`` is turned off: the held poses fix the scale).
+    Known inputs (`align.known`), preset and held exactly by every solver in every window: ``known_focal`` (a
+    scalar or (N,) pixels at the pairs' resolution; the mean when the focal is shared), ``known_c2w`` (N, 4, 4)
+    camera-to-world poses (then ``norm_pw_scale`` is turned off: the held poses fix the scale).
+
+    ``keep_windows``: every window's solved parameters in ``history.window_params``; ``init_params``:
+    whole-graph initial parameters instead of the MST init (tests, warm starts).
     """
-    cfg = config or AlignConfig()
-    known = known_focal is not None or known_c2w is not None
-    if known:
-        known_focal, known_c2w = check_known(pairs.n_frames, known_focal, known_c2w)
-        if cfg.window_wise or preset is not None:
-            raise ValueError("known focal / poses are not available in the window-wise mode")
-        if known_c2w is not None:
-            cfg = cfg.replace(norm_pw_scale=False)
-    solver = resolve_solver(solver if solver is not None else cfg.solver, parity, lm_iters)
-    kcfg = cfg.replace(solver=None)  # what the kernels see: the solver is not part of their programs
-    if (cfg.window_wise or preset is not None) and mask_refiner is not None:
-        raise ValueError("SAM2 mask refinement is not available in the window-wise mode")
-    if cfg.window_wise or preset is not None:  # long videos: windows with frozen overlap frames
-        from monst3r_jax.align.window import global_align_windowed
-
-        return global_align_windowed(pairs, cfg, solver=solver, parity=parity, dynamic_masks=dynamic_masks,
-                                     flow_backend=flow_backend, progress=progress, clean=clean,
-                                     update_masks=update_masks, resolve_masks=resolve_masks, preset=preset)
+    cfg, solver, plan, known_focal, known_c2w = _configure(pairs, config or AlignConfig(), solver, parity, lm_iters,
+                                                           preset, known_focal, known_c2w)
+    cfg = cfg.replace(solver=None)  # what the kernels see: the solver is not part of their programs
     timings: dict[str, float] = {}
-    pairs, dynamic_masks, self_masks = prepare_flow_and_masks(pairs, kcfg, parity, dynamic_masks, flow_backend,
-                                                             progress, timings)
-    sam2_masks = None
-    if mask_refiner is not None and self_masks:
-        with stage(timings, "sam2"):
-            dynamic_masks, sam2_masks = mask_refiner(pairs.images, dynamic_masks)
-        release(cfg)
-    with stage(timings, "init"):
-        params0 = mst_init(pairs, kcfg, parity=parity).params
-        hold = None
-        if known:
-            params0, hold = preset_known(params0, known_focal, known_c2w, kcfg.norm_pw_scale)
-    release(cfg)
+    pairs, masks, self_masks, sam2_masks = _prepare(pairs, cfg, parity, dynamic_masks, flow_backend, mask_refiner,
+                                                    progress, timings)
+    ref = _initialise(pairs, cfg, parity, init_params, known_focal, known_c2w, timings)
+    windowed = cfg.window_wise or preset is not None
+    run = Run(pairs=pairs, cfg=cfg, solver=solver, parity=parity, plan=tuple(plan), windowed=windowed, ref=ref,
+              preset=preset, focal_held=preset is not None or known_focal is not None,
+              poses_held=known_c2w is not None, im_conf=image_confidence(pairs) if windowed else None)
     with stage(timings, "solve"):
-        data = make_align_data(pairs, kcfg, dynamic_masks=dynamic_masks)
-        sols = [run_solver(solver, params0, Problem(data, kcfg), hold, progress)]
-    init_masks = dynamic_masks
+        st, sols, kept, data = _solve_pass(run, ref.with_preset(preset), masks, progress, timings)
+    init_masks = solved_masks = masks
     if self_masks and update_masks and not parity:
-        dynamic_masks, data, more = _update_and_resolve(sols[-1], solver, pairs, data, cfg, kcfg, init_masks,
-                                                        resolve_masks, progress, timings, hold)
-        sols += more
+        masks = _update_masks(run, st, init_masks, timings)
+        if resolve_masks:
+            release_memory()
+            with stage(timings, "resolve"):
+                st, more, kept, data = _solve_pass(dataclasses.replace(run, ref=st), st, masks, progress, timings,
+                                                   "resolve_", data)
+            sols += more
+            solved_masks = masks
     release(cfg)  # the solver's programs are not needed for the outputs
-    params = sols[-1].params
-    losses = final_objective(sols[-1], params, data, kcfg)
-    c2w, k, f, d = decoded(params)
-    n = pairs.n_frames
-    c2w, k, d = np.asarray(c2w, np.float64), np.asarray(k, np.float64), np.asarray(d, np.float32)
-    if k.shape[0] != n:
-        k = np.broadcast_to(k, (n, 3, 3)).copy()
-    f = np.broadcast_to(np.asarray(f, np.float64).reshape(-1), (n,)).copy()
-    pts3d, conf, im_conf = finalise(c2w, k, d, pairs, clean, timings)
+    c2w, K, d, losses = _solution(run, st, sols, data, solved_masks, timings)
+    pts3d, conf, im_conf = finalise(c2w, K, d, pairs, clean, timings)
     release(cfg)  # the caller writes outputs next; this call's programs and temporaries are not needed
-    return AlignResult(c2w=c2w, focals=f, intrinsics=k, depths=d, dynamic_masks=dynamic_masks, pts3d=pts3d,
-                       conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(decoded(params0)[0]),
-                       losses=losses, timings=timings, history=AlignHistory(solutions=sols, windows=[(0, 0, n)]),
-                       init_dynamic_masks=init_masks, sam2_masks=sam2_masks)
+    if windowed and progress and any(s.stop == Stop.NON_FINITE for s in sols):
+        print("window-wise alignment: a window's solver met non-finite values (see the warnings)", flush=True)
+    return AlignResult(c2w=c2w, focals=K[:, 0, 0].copy(), intrinsics=K, depths=d, dynamic_masks=masks, pts3d=pts3d,
+                       conf=conf, init_conf=im_conf.copy(), init_c2w=np.asarray(cam_to_world(ref.params()), np.float64),
+                       losses=losses, timings=timings, init_dynamic_masks=init_masks, sam2_masks=sam2_masks,
+                       history=AlignHistory(solutions=sols, windows=[tuple(w) for w in plan],
+                                            window_params=kept if keep_windows else None))

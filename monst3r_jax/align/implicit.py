@@ -1,6 +1,6 @@
 """Differentiating the aligned result w.r.t. the pairwise predictions: implicit adjoint at the LM optimum.
 
-``aligned_params(params0, data, cfg, lm)`` runs :func:`lm.solve_lm` and returns its optimum ``p*`` as a
+``aligned_params(params0, data, cfg, lm)`` runs `lm.LMSolver` and returns its optimum ``p*`` as a
 function of ``data`` that ``jax.grad`` / ``jax.vjp`` can differentiate (w.r.t. ``pred_i``, ``pred_j``,
 ``conf_i``, ``conf_j`` and, when present, ``flow_ij`` / ``flow_ji``). The solve itself is not differentiated
 (it is a Python loop with host-side acceptance tests): the gradient comes from the implicit function
@@ -381,10 +381,10 @@ def stationarity(p: AlignParams, data: AlignData, cfg: AlignConfig, fixed_frame:
 def newton_polish(p: AlignParams, data: AlignData, cfg: AlignConfig, fixed_frame: int | None = None,
                   with_flow: bool | None = None, frozen_frames=None, freeze_focal: bool = False, steps: int = 2,
                   opts: ImplicitConfig = ImplicitConfig()) -> AlignParams:
-    """``steps`` exact Newton steps on the chart gradient from ``p`` (same gauge as ``solve_lm``; same
+    """``steps`` exact Newton steps on the chart gradient from ``p`` (same gauge as the `LMSolver`; same
     matrix-free Hessian solve as the adjoint). Near a smooth strict minimum this converges quadratically,
     below the floor where the IRLS-LM (linearly convergent, acceptance by objective comparisons) stops;
-    no line search, so start from a solve_lm optimum. Eager only."""
+    no line search, so start from an `LMSolver` optimum. Eager only."""
     spec, pose_fixed = _gauge_spec(p, data, cfg, fixed_frame, with_flow, frozen_frames, freeze_focal,
                                    "newton_polish")
     spec = dataclasses.replace(spec, opts=opts)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.params import (
     AlignParams,
     cam_to_world,
@@ -58,14 +57,13 @@ def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return S
 
 
-def preset_known(params: AlignParams, focal=None, c2w=None, norm_pw_scale: bool = True) -> tuple[AlignParams, Hold]:
-    """Initial parameters with the known values set, and the `Hold` that keeps them (checked inputs:
-    `check_known`). ``norm_pw_scale``: the configuration's (the pair parameters are re-encoded without the
-    normalisation when poses are given; the caller turns it off)."""
+def preset_known(params: AlignParams, focal=None, c2w=None, norm_pw_scale: bool = True) -> AlignParams:
+    """Initial parameters with the known values set (checked inputs: `check_known`; held by every window's `hold.Hold`).
+    ``norm_pw_scale``: the configuration's (the pair parameters are re-encoded without the normalisation when
+    poses are given; the caller turns it off)."""
     n = params.poses.shape[0]
-    hold = Hold.frames(n, poses=c2w is not None, focal=focal is not None)
     if c2w is None:
-        return (params if focal is None else set_frames(params, np.arange(n), focals=focal)), hold
+        return params if focal is None else set_frames(params, np.arange(n), focals=focal)
     f = np.asarray(focal_values(params), np.float64) if focal is None else focal
     cams = np.asarray(cam_to_world(params), np.float64)
     S = _similarity(cams, c2w)
@@ -75,4 +73,4 @@ def preset_known(params: AlignParams, focal=None, c2w=None, norm_pw_scale: bool 
     sP = np.cbrt(np.linalg.det(P[:, :3, :3]))  # (E,) pair scales
     out = encode_params(c2w, f, depth, (P[:, :3, :3] / sP[:, None, None], P[:, :3, 3], sP),
                         shared_focal=params.focals.shape[0] == 1)
-    return (out if focal is not None else out._replace(focals=params.focals)), hold
+    return out if focal is not None else out._replace(focals=params.focals)

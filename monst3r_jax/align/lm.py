@@ -286,18 +286,3 @@ class LMSolver:
         return Solution(params=params, objective=off, terms={k: float(v) for k, v in terms.items()},
                         history=history, stop=stop, hold=hold, with_flow=with_flow)
 
-
-def solve_lm(params: AlignParams, data: AlignData, cfg: AlignConfig, lm: LMConfig = LMConfig(),
-             max_iters: int | None = None, verbose: bool = False, frozen_frames=None, freeze_focal: bool = False,
-             callback=None, hold: Hold | None = None) -> tuple[AlignParams, dict]:
-    """`LMSolver` as a function: ``(params, info)`` with the history's fields, 'init_objective', 'n_cams',
-    'fixed_frame' (the gauge frame, None when held poses fix it), 'frozen_frames', 'with_flow', 'stop',
-    'final_objective' / 'final_terms'. ``frozen_frames`` / ``freeze_focal``: ``Hold.frames`` shorthands."""
-    if hold is None:
-        hold = Hold.frames(params.poses.shape[0], frozen=frozen_frames, focal=freeze_focal,
-                           name="solve_lm: frozen_frames")
-    sol = LMSolver(lm, max_iters, verbose).solve(params, Problem(data, cfg), hold, callback=callback)
-    info = sol.history._asdict()
-    info.update(fixed_frame=sol.hold.gauge_frame, frozen_frames=np.flatnonzero(sol.hold.depth_fixed),
-                with_flow=sol.with_flow, stop=sol.stop, final_objective=sol.objective, final_terms=sol.terms)
-    return sol.params, info

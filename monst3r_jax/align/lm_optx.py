@@ -17,7 +17,7 @@ structured linear algebra:
   previous iterate is kept). The majoriser touches the objective at the current iterate and lies above it
   elsewhere, so any decrease of the weighted problem decreases the objective.
 
-Trade-off vs `solve_lm`: optimistix knows nothing about the diagonal depth block; with the default dense linear
+Trade-off vs `lm.LMSolver`: optimistix knows nothing about the diagonal depth block; with the default dense linear
 solvers (``lineax.AutoLinearSolver(well_posed=False)`` for Gauss-Newton, ``lineax.QR`` for LM) it materialises
 the (residuals x (N H W + 7N + 8E + 1)) Jacobian, so this is usable on small problems only (tests, a few
 thousand pixels). The structured IRLS/Schur solver (`lm.py`) is the fast default.

@@ -1,6 +1,6 @@
-"""The stages of the alignment driver that both modes share (`api.global_align`, `window`), each timed by `stage`:
-flow and self masks before the init, the global mask update after the solve, and the finalisation (world
-points, clean-up) of the solved cameras and depths."""
+"""The stages of the alignment driver (`api.global_align`), each timed by `stage`: flow and self masks before the
+init, a solve, the global mask update after the solve, and the finalisation (world points, clean-up) of the
+solved cameras and depths."""
 
 from __future__ import annotations
 

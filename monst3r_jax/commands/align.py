@@ -74,15 +74,14 @@ def _check(args) -> None:
     from monst3r_jax.cli import UserError
     from monst3r_jax.outputs import check_output_folder
 
-    if args.sam2_weights is not None and (args.window_wise or args.prev_output is not None):
-        raise UserError("--sam2-weights is not available with --window-wise / --prev-output")
     if args.sam2_weights is not None and not pathlib.Path(args.sam2_weights).exists():
         raise UserError(f"--sam2-weights {args.sam2_weights}: no such file or folder")
     if args.masks is not None and not pathlib.Path(args.masks).is_dir():
         raise UserError(f"--masks {args.masks}: no such folder")
     if (args.focal is not None or args.intrinsics is not None or args.poses is not None) and (
-            args.window_wise or args.prev_output is not None):
-        raise UserError("--focal / --intrinsics / --poses are not available with --window-wise / --prev-output")
+            args.prev_output is not None):
+        raise UserError("--focal / --intrinsics / --poses cannot be combined with --prev-output (its frames set the "
+                        "poses and the focal)")
     check_known_arguments(args)
     if not pathlib.Path(args.pairs).is_file():
         raise UserError(f"--pairs {args.pairs}: no such file")

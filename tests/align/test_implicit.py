@@ -2,7 +2,7 @@
 
 Problem: 3 frames at 1/24 resolution (6 x 10 pixels, 6 edges, K = 61 camera unknowns), noisy simulated
 predictions and noisy flows, so the optimum is not exact (objective ~0.1). Everything in float64: the
-finite differences re-run ``solve_lm`` (warm-started at the optimum, rtol 1e-15) for every perturbed data.
+finite differences re-run the `LMSolver` (warm-started at the optimum, rtol 1e-15) for every perturbed data.
 ~150 s for the file on the 2-core CPU (mostly compiling the LM step and the HVPs), hence ``slow``.
 
 The IFT derivative only exists where the objective is smooth at the optimum, and the official objective
@@ -29,16 +29,17 @@ from monst3r_jax.align.implicit import (
     nonsmooth_margins,
     stationarity,
 )
-from monst3r_jax.align.lm import LMConfig, solve_lm
+from monst3r_jax.align.lm import LMConfig, LMSolver
 from monst3r_jax.align.objective import make_align_data
 from monst3r_jax.align.params import cam_to_world, depths, focal_values
+from monst3r_jax.align.solution import Problem
 
 CFG = AlignConfig(chunk_size=4, temporal_smoothing_weight=0.01, flow_loss_weight=0.02, flow_loss_thre=0.0)
 LM = LMConfig(max_iters=300, rtol=1e-15)
 # Central differences along unit-rms directions, Richardson-extrapolated from steps h and 2h (the smallest
 # alignment residual at the optimum is ~1e-3, so the solution map is strongly curved on that scale: plain
-# central differences are 2 % off at h = 1e-3). Each re-solve is solve_lm + 2 Newton steps (`_resolve`):
-# solve_lm alone stops at its IRLS round-off floor (~1e-7 on the scalar), which limited the agreement to
+# central differences are 2 % off at h = 1e-3). Each re-solve is the LM + 2 Newton steps (`_resolve`):
+# the LM alone stops at its IRLS round-off floor (~1e-7 on the scalar), which limited the agreement to
 # ~1e-3 at h = 1e-4; polished, the measured agreement is <= 7e-7 relative on every direction.
 H_FD = 2e-5
 RTOL = 5e-6  # |implicit - FD| <= RTOL * |implicit| + ATOL
@@ -55,8 +56,8 @@ def setup():
     pairs, exact, _ = problem(frames=(0, 3, 6), stride=24, noise=1.0, flow_noise=1.5, seed=3)
     with enable_x64():
         data = _f64(make_align_data(pairs, CFG))
-        p, info = solve_lm(_f64(perturb(exact, seed=3)), data, CFG, LM)
-        yield data, p, info
+        sol = LMSolver(LM).solve(_f64(perturb(exact, seed=3)), Problem(data, CFG))
+        yield data, sol.params, sol.hold.gauge_frame
 
 
 def _scalar(q, wd):
@@ -65,12 +66,12 @@ def _scalar(q, wd):
     return jnp.sum(depths(q) * wd) + 3.0 * c2w[0, 0, 3] + 2.0 * c2w[1, 1, 2] - c2w[0, 2, 1] + 0.01 * focal_values(q)[0]
 
 
-def _resolve(p, data, info):
-    """solve_lm warm-started at ``p``, then 2 exact Newton steps: the IRLS-LM stops at its round-off floor
+def _resolve(p, data, gauge):
+    """The LM warm-started at ``p``, then 2 exact Newton steps: the IRLS-LM stops at its round-off floor
     (~1e-7 on the scalar here, it compares objective values), Newton drives the chart gradient to ~1e-13."""
-    q, _ = solve_lm(p, data, CFG, LM)
-    q = newton_polish(q, data, CFG, fixed_frame=info["fixed_frame"], steps=2)
-    gd, gc = stationarity(q, data, CFG, fixed_frame=info["fixed_frame"])
+    q = LMSolver(LM).solve(p, Problem(data, CFG)).params
+    q = newton_polish(q, data, CFG, fixed_frame=gauge, steps=2)
+    gd, gc = stationarity(q, data, CFG, fixed_frame=gauge)
     assert max(float(jnp.abs(gd).max()), float(jnp.abs(gc).max())) < 1e-11
     return q
 
@@ -83,11 +84,11 @@ def _richardson(f, x, u, h=H_FD):
 
 @pytest.mark.slow
 def test_implicit_vjp_matches_finite_differences_of_the_resolve(setup):
-    data, p, info = setup
+    data, p, gauge = setup
     with enable_x64():
-        assert info["fixed_frame"] != 0 and info["fixed_frame"] != 1  # the scalar's poses are not the gauge
+        assert gauge != 0 and gauge != 1  # the scalar's poses are not the gauge
         # preconditions of the IFT: a stationary point of the chart objective, away from every norm's kink
-        gd, gc = stationarity(p, data, CFG, fixed_frame=info["fixed_frame"])
+        gd, gc = stationarity(p, data, CFG, fixed_frame=gauge)
         assert max(float(jnp.abs(gd).max()), float(jnp.abs(gc).max())) < 1e-7
         m = nonsmooth_margins(p, data, CFG)
         assert m["align"] > 1e-4 and m["temporal_rot"] > 1e-3 and m["temporal_trans"] > 1e-3, m
@@ -107,7 +108,7 @@ def test_implicit_vjp_matches_finite_differences_of_the_resolve(setup):
         for k, g in zip(fields, grads):
             for _ in range(2 if k == "pred_i" else 1):
                 u = jnp.asarray(rng.standard_normal(g.shape))
-                fd = _richardson(lambda x, k=k: _scalar(_resolve(p, data._replace(**{k: x}), info), wd),
+                fd = _richardson(lambda x, k=k: _scalar(_resolve(p, data._replace(**{k: x}), gauge), wd),
                                  getattr(data, k), u)
                 out.append((k, fd, float(jnp.vdot(g, u))))
         print("implicit vs FD (field, FD, implicit, rel err):",
@@ -120,12 +121,12 @@ def test_implicit_vjp_matches_finite_differences_of_the_resolve(setup):
 def test_implicit_attach_equals_aligned_params(setup):
     """implicit_attach on a given optimum (the path for optima obtained elsewhere) gives aligned_params' value
     and cotangent; a missing gauge frame is a clear error."""
-    data, p, info = setup
+    data, p, gauge = setup
     with enable_x64():
         wd = jnp.asarray(np.random.default_rng(1).standard_normal(p.log_depth.shape))
 
         def via_attach(pred_j):
-            return _scalar(implicit_attach(p, data._replace(pred_j=pred_j), CFG, fixed_frame=info["fixed_frame"]), wd)
+            return _scalar(implicit_attach(p, data._replace(pred_j=pred_j), CFG, fixed_frame=gauge), wd)
 
         def via_solve(pred_j):
             return _scalar(aligned_params(p, data._replace(pred_j=pred_j), CFG, LM), wd)
@@ -144,12 +145,12 @@ def test_implicit_attach_equals_aligned_params(setup):
 @pytest.mark.slow
 def test_implicit_attach_under_jit_equals_eager(setup):
     """The traced backward (jax.scipy CG inside one XLA graph) gives the eager (host CG) cotangent."""
-    data, p, info = setup
+    data, p, gauge = setup
     with enable_x64():
         wd = jnp.asarray(np.random.default_rng(2).standard_normal(p.log_depth.shape))
 
         def loss(conf_j):
-            return _scalar(implicit_attach(p, data._replace(conf_j=conf_j), CFG, fixed_frame=info["fixed_frame"]),
+            return _scalar(implicit_attach(p, data._replace(conf_j=conf_j), CFG, fixed_frame=gauge),
                            wd)
 
         g_eager = jax.grad(loss)(data.conf_j)

@@ -20,10 +20,12 @@ from jax import enable_x64
 from lm_synth import perturb, problem
 
 from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.hold import Hold
 from monst3r_jax.align.implicit import aligned_params, newton_polish, nonsmooth_margins, stationarity
-from monst3r_jax.align.lm import LMConfig, solve_lm
+from monst3r_jax.align.lm import LMConfig, LMSolver
 from monst3r_jax.align.objective import make_align_data
 from monst3r_jax.align.params import cam_to_world, depths, pw_scales
+from monst3r_jax.align.solution import Problem
 
 CFG = AlignConfig(chunk_size=4, temporal_smoothing_weight=0.01, flow_loss_weight=0.02, flow_loss_thre=0.0,
                   norm_pw_scale=False)
@@ -55,7 +57,8 @@ def test_window_implicit_gradient_matches_finite_differences():
     with enable_x64():
         data = _f64(make_align_data(pairs, CFG))
         p0 = _f64(perturb(exact, seed=3))
-        p, info = solve_lm(p0, data, CFG, LM, **kw)
+        hold = Hold.frames(3, frozen=FROZEN, focal=True)
+        p = LMSolver(LM).solve(p0, Problem(data, CFG), hold).params
         p = newton_polish(p, data, CFG, steps=2, **kw)
         gd, gc = stationarity(p, data, CFG, **kw)
         assert max(float(jnp.abs(gd).max()), float(jnp.abs(gc).max())) < 1e-7
@@ -74,7 +77,7 @@ def test_window_implicit_gradient_matches_finite_differences():
 
         def resolved(x):
             d = data._replace(pred_j=x)
-            q, _ = solve_lm(p, d, CFG, LM, **kw)
+            q = LMSolver(LM).solve(p, Problem(d, CFG), hold).params
             return _scalar(newton_polish(q, d, CFG, steps=2, **kw), wd)
 
         def central(s):

@@ -12,6 +12,7 @@ import pytest
 from monst3r_jax.align.api import global_align
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.params import FOCAL_BREAK, encode_rigid
+from monst3r_jax.align.result import Preset
 
 pytest.importorskip("lm_synth")
 from lm_synth import problem  # noqa: E402
@@ -60,6 +61,7 @@ def test_known_focal_and_poses_are_held_exactly(exact, solver):
     cfg = AlignConfig(niter=4, flow_loss_weight=0.0)
     kw = dict(solver=solver, lm_iters=3, progress=False, clean=False, update_masks=False)
     res = global_align(pairs, cfg, known_focal=f, known_c2w=c2w, **kw)
+    assert res.history.windows == [(0, 0, n)]  # the whole video is the plan of one window
     want_f = FOCAL_BREAK * jnp.log(jnp.mean(jnp.full((n,), f, jnp.float32), keepdims=True))
     want_p = encode_rigid(c2w)
     for sol in res.history.solutions:  # bitwise: the held coordinates never move
@@ -69,6 +71,39 @@ def test_known_focal_and_poses_are_held_exactly(exact, solver):
     np.testing.assert_allclose(res.focals, f, rtol=2e-6)
     np.testing.assert_allclose(res.c2w, c2w, atol=1e-5)
     assert np.isfinite(res.losses["total"])
+
+
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_known_focal_and_poses_are_held_exactly_in_every_window(exact, solver):
+    """Window-wise (4 frames, windows [0, 3) and [1, 4) with frames 1, 2 frozen in the second): the known values
+    are the start and stay put in every window, beside the frozen frames' hold."""
+    pairs, _, gt = exact
+    f = 1.1 * gt["f"]
+    c2w = gt["c2w"].copy()
+    c2w[:, :3, 3] *= 3.0
+    cfg = AlignConfig(niter=4, flow_loss_weight=0.0, window_wise=True, window_size=3, window_overlap_ratio=0.5)
+    res = global_align(pairs, cfg, known_focal=f, known_c2w=c2w, solver=solver, lm_iters=3, progress=False,
+                       clean=False, update_masks=False, keep_windows=True)
+    assert res.history.windows == [(0, 0, 3), (1, 3, 4)]
+    want_f = FOCAL_BREAK * jnp.log(jnp.mean(jnp.full((pairs.n_frames,), f, jnp.float32), keepdims=True))
+    want_p = np.asarray(encode_rigid(c2w))
+    for sol, (s0, _, e) in zip(res.history.solutions, res.history.windows):  # bitwise, in every window
+        np.testing.assert_array_equal(np.asarray(sol.params.focals), np.asarray(want_f))
+        np.testing.assert_array_equal(np.asarray(sol.params.poses), want_p[s0:e])
+    w0, w1 = res.history.window_params  # the second window's frozen frames keep the first's depths
+    np.testing.assert_array_equal(np.asarray(w1.log_depth[:2]), np.asarray(w0.log_depth[1:3]))
+    # decoded: float32 encoding round trip only, as in the global mode
+    np.testing.assert_allclose(res.focals, f, rtol=2e-6)
+    np.testing.assert_allclose(res.c2w, c2w, atol=1e-5)
+    assert np.isfinite(res.losses["total"])
+
+
+def test_known_inputs_and_a_preset_are_refused(exact):
+    pairs = exact[0]
+    preset = Preset(c2w=np.eye(4)[None], depths=np.ones((1, *pairs.hw), np.float32), intrinsics=np.eye(3)[None],
+                    images=pairs.images[:1])
+    with pytest.raises(ValueError, match="cannot be combined with a preset"):
+        global_align(pairs, AlignConfig(), known_focal=5.0, preset=preset, progress=False)
 
 
 def test_known_focal_alone_leaves_the_poses_free(exact):

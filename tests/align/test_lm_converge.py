@@ -14,10 +14,12 @@ import pytest
 from lm_synth import perturb, problem
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm import LMConfig, solve_lm
+from monst3r_jax.align.hold import Hold
+from monst3r_jax.align.lm import LMConfig, LMSolver
 from monst3r_jax.align.lm_optx import solve_lm_optx
 from monst3r_jax.align.objective import make_align_data, objective
 from monst3r_jax.align.params import cam_to_world, depths, focal_values
+from monst3r_jax.align.solution import Problem
 
 CFG = AlignConfig(chunk_size=4, temporal_smoothing_weight=0.0)
 
@@ -35,22 +37,23 @@ def test_lm_converges_to_exact_solution_monotonically(stride):
     data = make_align_data(pairs, CFG)
     p0 = perturb(exact, seed=1)
     start = float(objective(p0, data, CFG, epoch=CFG.flow_start_iter)[0])
-    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12, rtol=1e-9, hessian_stride=stride))
-    assert info["with_flow"]
-    obj = np.concatenate([[info["init_objective"]], info["objective"]])
+    sol = LMSolver(LMConfig(max_iters=12, rtol=1e-9, hessian_stride=stride)).solve(p0, Problem(data, CFG))
+    p, hist = sol.params, sol.history
+    assert sol.with_flow
+    obj = np.concatenate([[hist.init_objective], hist.objective])
     assert np.all(np.diff(obj) <= 0.0), obj  # accepted steps only lower the objective
-    acc = np.concatenate([[True], info["accepted"]])
-    assert np.all(np.diff(obj)[info["accepted"]] < 0)
+    acc = np.concatenate([[True], hist.accepted])
+    assert np.all(np.diff(obj)[hist.accepted] < 0)
     assert acc.sum() >= 3
     final, terms = objective(p, data, CFG, epoch=CFG.flow_start_iter)
     final = float(final)
     # the reported value is H5's objective (jit vs eager round-off at the float32 floor: atol)
     np.testing.assert_allclose(final, obj[-1], rtol=1e-5, atol=1e-7)
     # the solver's terms at the returned parameters (global_align reports them instead of re-evaluating)
-    np.testing.assert_allclose(info["final_objective"], final, rtol=1e-5, atol=1e-7)
-    assert set(info["final_terms"]) == set(terms)
+    np.testing.assert_allclose(sol.objective, final, rtol=1e-5, atol=1e-7)
+    assert set(sol.terms) == set(terms)
     for k, v in terms.items():
-        np.testing.assert_allclose(info["final_terms"][k], float(v), rtol=1e-5, atol=1e-7, err_msg=k)
+        np.testing.assert_allclose(sol.terms[k], float(v), rtol=1e-5, atol=1e-7, err_msg=k)
     # float32 floor: the exact solution itself evaluates to ~2e-7 (round-off in the residuals)
     exact_obj = float(objective(exact, data, CFG, epoch=CFG.flow_start_iter)[0])
     assert final < max(4 * exact_obj, 1e-6) and final < 1e-5 * start, (final, exact_obj, start)
@@ -74,8 +77,9 @@ def test_lm_frozen_frames_stay_put_and_fix_the_gauge():
     keep = np.arange(4) < 2
     p0 = p0._replace(poses=jnp.where(keep[:, None], exact.poses, p0.poses),
                      log_depth=jnp.where(keep[:, None, None], exact.log_depth, p0.log_depth))
-    p, info = solve_lm(p0, data, CFG, LMConfig(max_iters=12, rtol=1e-9), frozen_frames=[0, 1])
-    assert info["fixed_frame"] is None and info["frozen_frames"].tolist() == [0, 1]
+    sol = LMSolver(LMConfig(max_iters=12, rtol=1e-9)).solve(p0, Problem(data, CFG), Hold.frames(4, frozen=[0, 1]))
+    p = sol.params
+    assert sol.hold.gauge_frame is None and np.flatnonzero(sol.hold.depth_fixed).tolist() == [0, 1]
     np.testing.assert_array_equal(np.asarray(p.poses[:2]), np.asarray(p0.poses[:2]))
     np.testing.assert_array_equal(np.asarray(p.log_depth[:2]), np.asarray(p0.log_depth[:2]))
     c2w = np.asarray(cam_to_world(p), np.float64)
@@ -84,10 +88,10 @@ def test_lm_frozen_frames_stay_put_and_fix_the_gauge():
     assert np.degrees(rot_err).max() < 0.01
     assert np.max(np.abs(np.asarray(depths(p))[2:] / gt["depth"][2:] - 1)) < 1e-3
     # a frozen focal stays put too
-    pf, _ = solve_lm(p0, data, CFG, LMConfig(max_iters=2), frozen_frames=[0, 1], freeze_focal=True)
+    pf = LMSolver(LMConfig(max_iters=2)).solve(p0, Problem(data, CFG), Hold.frames(4, frozen=[0, 1], focal=True)).params
     np.testing.assert_array_equal(np.asarray(pf.focals), np.asarray(p0.focals))
     with pytest.raises(ValueError, match="frozen_frames must be in 0..3"):
-        solve_lm(p0, data, CFG, frozen_frames=[7])
+        Hold.frames(4, frozen=[7])
 
 
 @pytest.mark.parametrize("solver", ["gauss_newton", "lm"])
@@ -101,7 +105,7 @@ def test_optimistix_irls_path_reaches_the_same_minimum(solver):
     start = float(objective(p0, data, CFG, epoch=CFG.flow_start_iter)[0])
     p, info = solve_lm_optx(p0, data, CFG, solver=solver, outer_iters=15)
     final = float(objective(p, data, CFG, epoch=CFG.flow_start_iter)[0])
-    pl, _ = solve_lm(p0, data, CFG, LMConfig(max_iters=10))
+    pl = LMSolver(LMConfig(max_iters=10)).solve(p0, Problem(data, CFG)).params
     final_lm = float(objective(pl, data, CFG, epoch=CFG.flow_start_iter)[0])
     obj = info["objective"]
     assert info["with_flow"] and obj[0] == pytest.approx(start, rel=1e-6)

@@ -17,9 +17,10 @@ from align_problem import fixture_problem, fixture_state
 from conftest import shared_path
 
 from monst3r_jax.align.config import AlignConfig
-from monst3r_jax.align.lm import LMConfig, solve_lm
+from monst3r_jax.align.lm import LMConfig, LMSolver
 from monst3r_jax.align.objective import make_align_data, objective
 from monst3r_jax.align.params import cam_to_world, depths
+from monst3r_jax.align.solution import Problem
 from monst3r_jax.eval.depth import depth_metrics
 from monst3r_jax.eval.pose import pose_metrics
 
@@ -33,8 +34,9 @@ def test_lm_on_fixture_beats_official_adam():
     obj50 = float(objective(p50, data, cfg, epoch=cfg.flow_start_iter)[0])
     ref = json.loads(shared_path("bench", "fixtures", "objective_fixture.json").read_text())
     np.testing.assert_allclose(obj50, ref["losses"]["state50"]["epoch9999"]["total"], rtol=1e-5)
-    p, info = solve_lm(p0, data, cfg, LMConfig(max_iters=12))
-    obj = np.concatenate([[info["init_objective"]], info["objective"]])
+    sol = LMSolver(LMConfig(max_iters=12)).solve(p0, Problem(data, cfg))
+    p = sol.params
+    obj = np.concatenate([[sol.history.init_objective], sol.history.objective])
     assert np.all(np.diff(obj) <= 0)
     final = float(objective(p, data, cfg, epoch=cfg.flow_start_iter)[0])
     assert final < obj50 - 0.005, (final, obj50)

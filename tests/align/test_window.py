@@ -9,16 +9,22 @@ import numpy as np
 import pytest
 from lm_synth import perturb, problem
 
+from monst3r_jax.align.api import global_align
 from monst3r_jax.align.config import AlignConfig
 from monst3r_jax.align.lm import LMConfig, LMSolver
 from monst3r_jax.align.params import cam_to_world
 from monst3r_jax.align.result import Preset
-from monst3r_jax.align.window import Window, global_align_windowed, sub_pairs, window_plan
+from monst3r_jax.align.window import Window, sub_pairs, window_plan
 from monst3r_jax.outputs import Reconstruction, read_output_folder, write_output_folder
 
 # exact problem (noise-free predictions, no temporal or flow term): the minimum is ~0 at the exact solution
 CFG = AlignConfig(chunk_size=4, temporal_smoothing_weight=0.0, flow_loss_weight=0.0)
-LM = LMConfig(max_iters=10, rtol=1e-9)
+LM = LMSolver(LMConfig(max_iters=10, rtol=1e-9))
+
+
+def _windowed(pairs, cfg, **kw):
+    """`global_align` with windows of 4 frames, overlap 0.5."""
+    return global_align(pairs, cfg.replace(window_wise=True, window_size=4, window_overlap_ratio=0.5), **kw)
 
 
 def test_window_plan_follows_the_official_rule():
@@ -81,8 +87,7 @@ def test_windowed_lm_reaches_the_exact_solution_with_frozen_overlap(synth):
     frames are the first window's solved values bit for bit; the focal is frozen after window 0."""
     pairs, exact, gt = synth
     p0 = perturb(exact, seed=1, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
-    res = global_align_windowed(pairs, CFG, 4, 0.5, solver="lm", init_params=p0, lm_config=LM, clean=False,
-                                keep_windows=True, progress=False)
+    res = _windowed(pairs, CFG, solver=LM, init_params=p0, clean=False, keep_windows=True, progress=False)
     assert res.history.windows == [(0, 0, 4), (2, 4, 6)]
     dep, rot, tr = _gauge_errors(res.c2w, res.depths, gt)
     # float32 floor of the solver ~1e-6 (test_lm_converge); measured 3e-7 / 5e-6 deg / 5e-7
@@ -103,8 +108,8 @@ def test_adam_parity_windows_freeze_the_overlap(synth):
     pairs, exact, _ = synth
     cfg = CFG.replace(niter=20)
     p0 = perturb(exact, seed=1, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
-    res = global_align_windowed(pairs, cfg, 4, 0.5, solver="adam", parity=True, init_params=p0, clean=False,
-                                keep_windows=True, progress=False)
+    res = _windowed(pairs, cfg, solver="adam", parity=True, init_params=p0, clean=False, keep_windows=True,
+                    progress=False)
     w0, w1 = res.history.window_params
     np.testing.assert_array_equal(np.asarray(w1.poses[:2]), np.asarray(w0.poses[2:4]))
     np.testing.assert_array_equal(np.asarray(w1.log_depth[:2]), np.asarray(w0.log_depth[2:4]))
@@ -112,23 +117,23 @@ def test_adam_parity_windows_freeze_the_overlap(synth):
     for sol in res.history.solutions:
         assert sol.history.total[-1] < 0.5 * sol.history.total[0], sol.history.total
     with pytest.raises(ValueError, match="solver='adam'"):
-        global_align_windowed(pairs, cfg, 4, 0.5, solver="lm", parity=True, init_params=p0, progress=False)
+        _windowed(pairs, cfg, solver="lm", parity=True, init_params=p0, progress=False)
 
 
 def test_continuation_from_an_output_folder_keeps_the_preset_frames(synth, tmp_path):
     """Frames 0..3 aligned and written; frames 2..5 aligned with --prev-output: frames 2, 3 (the last
     int(4 * 0.5) of the folder) come back bit for bit and the new frames continue the same gauge."""
     pairs, exact, gt = synth
-    first = global_align_windowed(_frames(pairs, 0, 4), CFG, 4, 0.5, solver="lm", init_params=_slice(exact, 0, 4),
-                                  lm_config=LM, clean=False, progress=False)
+    first = _windowed(_frames(pairs, 0, 4), CFG, solver=LM, init_params=_slice(exact, 0, 4), clean=False,
+                      progress=False)
     rec = Reconstruction(images=pairs.images[:4], c2w=first.c2w, intrinsics=first.intrinsics, depths=first.depths,
                          conf=first.conf, init_conf=first.init_conf, dynamic_masks=first.dynamic_masks)
     out = write_output_folder(tmp_path / "prev", rec, glb=False, colmap=False, report=False)
     saved = read_output_folder(out)
     preset = Preset.from_reconstruction(saved, 2, source=str(out))
     p0 = perturb(_slice(exact, 2, 6), seed=3, rot_deg=0.5, trans=0.01, depth=0.01, focal=0.01, pair=0.01)
-    cont = global_align_windowed(_frames(pairs, 2, 6), CFG, 4, 0.5, solver="lm", init_params=p0, lm_config=LM,
-                                 clean=False, progress=False, preset=preset)
+    cont = global_align(_frames(pairs, 2, 6), CFG.replace(window_size=4, window_overlap_ratio=0.5), solver=LM,
+                        init_params=p0, clean=False, progress=False, preset=preset)  # a preset implies windows
     assert cont.history.windows == [(0, 2, 4)]
     np.testing.assert_array_equal(cont.c2w[:2], saved.c2w[2:])
     np.testing.assert_array_equal(cont.depths[:2], saved.depths[2:])
@@ -141,20 +146,50 @@ def test_continuation_from_an_output_folder_keeps_the_preset_frames(synth, tmp_p
     wrong = _frames(pairs, 2, 6)
     wrong.images[:] = 7
     with pytest.raises(ValueError, match="differ from the first 2 frames"):
-        global_align_windowed(wrong, CFG, 4, 0.5, solver="lm", init_params=p0, preset=preset, progress=False)
+        _windowed(wrong, CFG, solver="lm", init_params=p0, preset=preset, progress=False)
 
 
-def test_global_align_dispatches_and_cli_flags(monkeypatch, synth):
+def test_sam2_refinement_runs_on_the_whole_clip_before_the_windows(synth, monkeypatch):
+    """A (fake) SAM2 refiner is called once, on the whole clip's self masks, before the windows (as the official,
+    which refines in the optimiser's set-up, PIPELINE §5.6); every window's solve gets the refined masks of its
+    frames and the result keeps the SAM2-only masks."""
+    from monst3r_jax.align import api, window
+
+    pairs, exact, _ = synth
+    n, (h, w) = pairs.n_frames, pairs.hw
+    self_masks = np.zeros((n, h, w), bool)
+    self_masks[:, :2] = True
+    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, self_masks, True))  # as if computed
+    seen, calls = [], []
+    real = window.make_align_data
+    monkeypatch.setattr(window, "make_align_data", lambda sub, cfg, dynamic_masks: seen.append(dynamic_masks.copy())
+                        or real(sub, cfg, dynamic_masks=dynamic_masks))
+
+    def refiner(images, masks):
+        calls.append((images.shape, masks.copy()))
+        sam2 = np.zeros_like(masks)
+        sam2[..., w // 2:] = True
+        return masks | sam2, sam2
+
+    res = _windowed(pairs, CFG, solver=LMSolver(LMConfig(max_iters=1)), init_params=exact, mask_refiner=refiner,
+                    update_masks=False, clean=False, progress=False)
+    ((shape, given),) = calls
+    assert shape == pairs.images.shape
+    np.testing.assert_array_equal(given, self_masks)
+    refined = self_masks.copy()
+    refined[..., w // 2:] = True
+    assert res.history.windows == [(0, 0, 4), (2, 4, 6)] and len(seen) == 3  # two windows, then the whole graph
+    for got, (s0, _, e) in zip(seen, res.history.windows + [(0, 0, n)]):
+        np.testing.assert_array_equal(got, refined[s0:e])
+    np.testing.assert_array_equal(res.init_dynamic_masks, refined)
+    np.testing.assert_array_equal(res.sam2_masks, np.broadcast_to(np.arange(w) >= w // 2, (n, h, w)))
+
+
+def test_cli_window_flags():
     import argparse
 
-    from monst3r_jax.align import api, window
     from monst3r_jax.commands import align as cmd
 
-    seen = {}
-    monkeypatch.setattr(window, "global_align_windowed", lambda pairs, cfg, **kw: seen.update(cfg=cfg, **kw) or "ok")
-    cfg = AlignConfig(window_wise=True, window_size=4, window_overlap_ratio=0.5)
-    assert api.global_align(synth[0], cfg, solver="lm") == "ok" and seen["cfg"] is cfg
-    assert isinstance(seen["solver"], LMSolver)
     parser = argparse.ArgumentParser()
     cmd.add_parser(parser.add_subparsers())
     args = parser.parse_args(["align", "--pairs", "p.npz", "--output", "o", "--window-wise", "--window-size", "8",

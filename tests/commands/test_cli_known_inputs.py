@@ -56,8 +56,8 @@ CASES = [  # (id, argv with {t} = the tmp folder, text the one-line error must h
     ("poses 7 values", R("--poses", "{t}/pshort.txt"), "expected 8 values"),
     ("poses missing", R("--poses", "{t}/nope.txt"), "--poses {t}/nope.txt: no such file"),
     ("feedforward", R("--mode", "feedforward", "--focal", "500"), "--focal needs --mode optimize"),
-    ("align window-wise", ["align", "--pairs", "{t}/p2.txt", "--output", "{t}/out", "--window-wise", "--focal", "5"],
-     "not available with --window-wise"),
+    ("align prev-output", ["align", "--pairs", "{t}/p2.txt", "--output", "{t}/out", "--prev-output", "{t}", "--focal",
+                           "5"], "cannot be combined with --prev-output"),
 ]
 
 
@@ -81,7 +81,8 @@ def test_focal_scale_follows_the_frames_resize():
     assert frame_focal_scale((640, 480), 224) == round(224 * 4 / 3) / 640  # long side to 299, then the crop
 
 
-def test_align_passes_the_known_inputs_to_global_align(tmp_path, monkeypatch):
+@pytest.mark.parametrize("window", [[], ["--window-wise", "--window-size", "2"]], ids=["global", "window-wise"])
+def test_align_passes_the_known_inputs_to_global_align(tmp_path, monkeypatch, window):
     from monst3r_jax.align import api
     from monst3r_jax.align.pairs_io import PairsData, save_pairs
     from monst3r_jax.io.trajectory_files import write_tum
@@ -105,14 +106,15 @@ def test_align_passes_the_known_inputs_to_global_align(tmp_path, monkeypatch):
     seen = {}
 
     def fake(pairs, cfg, **kw):
-        seen.update(kw)
+        seen.update(kw, cfg=cfg)
         raise SystemExit(0)
 
     monkeypatch.setattr(api, "global_align", fake)
     with pytest.raises(SystemExit):
         main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(tmp_path / "out"), "--flow-loss-weight",
               "0", "--masks", str(tmp_path / "m"), "--intrinsics", str(tmp_path / "k.txt"),
-              "--poses", str(tmp_path / "traj.txt")])
+              "--poses", str(tmp_path / "traj.txt"), *window])
+    assert seen["cfg"].window_wise == bool(window)
     np.testing.assert_array_equal(seen["dynamic_masks"], masks)
     np.testing.assert_array_equal(seen["known_focal"], np.full(n, 8.0))  # (fx + fy) / 2, one K for all frames
     np.testing.assert_allclose(seen["known_c2w"], c2w, atol=1e-12)

@@ -27,21 +27,21 @@ class _Stop(Exception):
 
 def _staged(monkeypatch, self_masks: bool):
     """global_align up to the solve: self masks as if computed (the PairViewer stage is not under test), a stub
-    init, and make_align_data capturing the masks the solve would use, then stopping."""
+    init, and the solve pass capturing the masks it would use, then stopping."""
     from monst3r_jax.align import api
 
-    pairs = SimpleNamespace(images=np.zeros((3, 4, 6, 3), np.uint8))
+    pairs = SimpleNamespace(images=np.zeros((3, 4, 6, 3), np.uint8), n_frames=3, hw=(4, 6))
     masks = np.zeros((3, 4, 6), bool)
     masks[:, :2, :3] = True
     seen = {}
     monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, masks, self_masks))
-    monkeypatch.setattr(api, "mst_init", lambda *a, **k: SimpleNamespace(params=None))
+    monkeypatch.setattr(api, "_initialise", lambda *a, **k: SimpleNamespace(with_preset=lambda preset: None))
 
-    def capture(p, cfg, dynamic_masks):
-        seen["masks"] = dynamic_masks
+    def capture(run, start, masks, *a, **k):
+        seen["masks"] = masks
         raise _Stop
 
-    monkeypatch.setattr(api, "make_align_data", capture)
+    monkeypatch.setattr(api, "_solve_pass", capture)
     return api, pairs, masks, seen
 
 
@@ -59,9 +59,7 @@ def test_refiner_runs_on_self_masks_only(monkeypatch, self_masks):
         assert ref.calls == [] and seen["masks"] is masks
 
 
-def test_parity_output_masks_and_window_wise():
-    from monst3r_jax.align.api import global_align
-    from monst3r_jax.align.config import AlignConfig
+def test_parity_output_masks():
     from monst3r_jax.pipeline import output_masks
 
     dyn, sam2 = np.zeros((2, 3, 4), bool), np.ones((2, 3, 4), bool)
@@ -69,21 +67,16 @@ def test_parity_output_masks_and_window_wise():
     assert output_masks(res, parity=True) is sam2  # the official dynamic_mask_*.png
     assert output_masks(res, parity=False) is dyn
     assert output_masks(SimpleNamespace(dynamic_masks=dyn, sam2_masks=None), parity=True) is dyn
-    with pytest.raises(ValueError, match="window-wise"):
-        global_align(SimpleNamespace(), AlignConfig(window_wise=True), mask_refiner=_StubRefiner())
 
 
 def test_cli_flags(tmp_path, capsys):
     from monst3r_jax.cli import main
 
-    rc = main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(tmp_path / "o"), "--window-wise",
-               "--sam2-weights", str(tmp_path / "s.pt")])
-    err = capsys.readouterr().err
-    assert rc != 0 and "--sam2-weights is not available with --window-wise" in err and err.count("\n") == 1
-    rc = main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(tmp_path / "o"),
-               "--sam2-weights", str(tmp_path / "s.pt")])
-    err = capsys.readouterr().err
-    assert rc != 0 and "s.pt: no such file" in err
+    for window in ([], ["--window-wise"]):  # the refinement runs before the windows: window-wise accepts it too
+        rc = main(["align", "--pairs", str(tmp_path / "p.npz"), "--output", str(tmp_path / "o"), *window,
+                   "--sam2-weights", str(tmp_path / "s.pt")])
+        err = capsys.readouterr().err
+        assert rc != 0 and "s.pt: no such file" in err and err.count("\n") == 1
 
 
 def test_sam2_refiner_passes_frames_in_unit_range(monkeypatch):
