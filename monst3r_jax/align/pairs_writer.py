@@ -46,16 +46,23 @@ def _check_edges_images(where: str, edges, images) -> tuple[np.ndarray, np.ndarr
 class PairsWriter:
     """Write a saved-pairs file pair by pair (module docstring).
 
-    edges: (E, 2) int; images: (N, H, W, 3) uint8; meta: JSON text stored as in ``save_pairs``.
+    edges: (E, 2) int; images: (N, H, W, 3) uint8; meta: JSON text stored as in ``save_pairs``;
+    dynamic_masks: optional (N, H, W) bool, stored as the file's ``dynamic_masks``.
     ``write`` validates each batch as ``load_pairs`` would (shape, finite, confidences > 0); ``close``
     refuses to finish while any row is unwritten."""
 
-    def __init__(self, path, edges, images, meta: str = ""):
+    def __init__(self, path, edges, images, meta: str = "", dynamic_masks=None):
         self.path = Path(os.fspath(path))
         self._where = f"PairsWriter({self.path})"
         self.edges, self.images = _check_edges_images(self._where, edges, images)
         self.meta = str(meta)
         e, (h, w) = len(self.edges), self.images.shape[1:3]
+        self.dynamic_masks = None
+        if dynamic_masks is not None:
+            self.dynamic_masks = np.asarray(dynamic_masks, bool)
+            if self.dynamic_masks.shape != (len(self.images), h, w):
+                raise ValueError(f"{self._where}: 'dynamic_masks' has shape {self.dynamic_masks.shape}, expected "
+                                 f"{(len(self.images), h, w)}")
         self._shapes = {"pts1": (e, h, w, 3), "conf1": (e, h, w), "pts2": (e, h, w, 3), "conf2": (e, h, w)}
         self._written = np.zeros(e, bool)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -126,6 +133,8 @@ class PairsWriter:
                     with open(self._dir / f"{k}.npy", "rb") as src, z.open(f"{k}.npy", "w", force_zip64=True) as dst:
                         shutil.copyfileobj(src, dst, _CHUNK)
                 self._member(z, "images", self.images)
+                if self.dynamic_masks is not None:
+                    self._member(z, "dynamic_masks", self.dynamic_masks)
                 if self.meta:
                     self._member(z, "meta", np.asarray(self.meta))
         finally:

@@ -1,0 +1,211 @@
+"""Window-wise alignment in memory bounded by the window: long videos read from a `pairs_source.PairsSource`.
+
+The windows are `window.window_plan`'s and each is solved as in `window.global_align_windowed` (default mode:
+frozen overlap frames, free frames moved onto them by a Sim(3), pair poses re-fitted, `window._window_start`),
+but nothing global is ever built: per window, the source gives that window's pairs (`PairsSource.window`), the
+flows (if the file has none) and the self masks (if neither given nor stored) are computed on them, the MST
+init runs on the window's own graph (it is the reference that the frozen frames map onto the solved ones),
+the solver runs, and the frames no later window changes (all up to the window's end: the next window only
+freezes them) go to the ``sink`` at once. What stays in memory across windows: the carried overlap frames
+and, per frame, the 4x4 pose and the focal (~150 bytes a frame); so the peak is set by the window size, the
+resolution and the graph, not by the clip length (`benchmarks/long_clip.py`).
+
+Deviations from `global_align_windowed`, each because the global version needs the whole clip in memory:
+the MST init per window instead of once on the whole graph; self masks, and their update and re-solve
+(``update_masks`` / ``resolve_masks``), per window instead of from the stitched solution; the output
+confidence is the frame's max over the pairs of the window that solved it (not over all its pairs); no
+point-cloud clean-up (it compares every frame with every other); no whole-graph final objective (each
+window's is in ``windows``). Parity mode and presets are not available here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from monst3r_jax.align.config import AlignConfig
+from monst3r_jax.align.hold import Hold
+from monst3r_jax.align.mst import image_confidence, mst_init
+from monst3r_jax.align.objective import make_align_data
+from monst3r_jax.align.pairs_source import PairsSource
+from monst3r_jax.align.params import decoded
+from monst3r_jax.align.progress import reports_progress
+from monst3r_jax.align.solution import Problem
+from monst3r_jax.align.solvers import resolve_solver, solver_from_name
+from monst3r_jax.align.stages import _iterations, global_mask_update, prepare_flow_and_masks, run_solver, stage
+from monst3r_jax.align.window import Window, _decode, _Run, _State, _window_start, window_plan
+from monst3r_jax.geometry.unproject import unproject_np
+
+
+@dataclasses.dataclass
+class StreamedResult:
+    """Cameras of every frame (small) and a summary per window; the per-frame maps went to the sink.
+    c2w (N, 4, 4) float64, focals (N,), intrinsics (N, 3, 3); windows: one dict per solve (start, opt_start,
+    end, pairs, stop, objective, iterations, resolve)."""
+    c2w: np.ndarray
+    focals: np.ndarray
+    intrinsics: np.ndarray
+    windows: list
+    timings: dict
+    reads: dict
+
+
+class FrameArrays:
+    """A sink that keeps the per-frame maps in memory (small clips, tests): depths (N, H, W), pts3d
+    (N, H, W, 3), conf (N, H, W) float32, dynamic_masks (N, H, W) bool."""
+
+    def __init__(self, n: int, hw: tuple[int, int]):
+        h, w = hw
+        self.depths, self.conf = np.zeros((n, h, w), np.float32), np.zeros((n, h, w), np.float32)
+        self.pts3d, self.dynamic_masks = np.zeros((n, h, w, 3), np.float32), np.zeros((n, h, w), bool)
+
+    def write(self, start: int, **maps) -> None:
+        for k, a in maps.items():
+            getattr(self, k)[start:start + len(a)] = a
+
+    def close(self, **cameras) -> None:
+        pass
+
+
+_MAPS = {"depths": ((), np.float32), "pts3d": ((3,), np.float32), "conf": ((), np.float32),
+         "dynamic_masks": ((), np.bool_)}
+
+
+class FrameFolder:
+    """A sink that writes the per-frame maps as they come into ``<folder>/<key>.npy`` (plain writes at the
+    frames' offsets: the page cache, not the process, holds them) and, on ``close``, ``cameras.npz`` (c2w,
+    focals, intrinsics). The folder appears complete or not at all (built beside it, renamed in)."""
+
+    def __init__(self, folder, n: int, hw: tuple[int, int]):
+        self.folder = Path(folder)
+        if self.folder.exists():
+            raise ValueError(f"output folder {self.folder} exists (choose a new one)")
+        self.folder.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.folder.parent / f".{self.folder.name}.tmp-{os.getpid()}"
+        self._tmp.mkdir()
+        self._files, self._offsets = {}, {}
+        for k, (tail, dt) in _MAPS.items():
+            f = open(self._tmp / f"{k}.npy", "wb")  # noqa: SIM115 - kept open until close()
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(np.dtype(dt)),
+                                                     "fortran_order": False, "shape": (n, *hw, *tail)})
+            self._files[k], self._offsets[k] = f, f.tell()
+
+    def write(self, start: int, **maps) -> None:
+        for k, a in maps.items():
+            a = np.ascontiguousarray(a, _MAPS[k][1])
+            os.pwrite(self._files[k].fileno(), a.data, self._offsets[k] + start * a[0].nbytes)
+
+    def close(self, **cameras) -> None:
+        for f in self._files.values():
+            f.close()
+        np.savez(self._tmp / "cameras.npz", **cameras)
+        os.replace(self._tmp, self.folder)
+
+    def abort(self) -> None:
+        import shutil
+
+        for f in self._files.values():
+            f.close()
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+def _solve_one(solver, params, sub, wcfg, masks, hold, progress):
+    data = make_align_data(sub, wcfg, dynamic_masks=masks)
+    return run_solver(solver, params, Problem(data, wcfg), hold, progress), data
+
+
+def _summary(win, sub, sol, resolve: bool) -> dict:
+    return dict(start=win.start, opt_start=win.opt_start, end=win.end, pairs=sub.n_edges, stop=str(sol.stop),
+                objective=float(sol.objective), iterations=_iterations(sol), resolve=resolve)
+
+
+def _window(src, kcfg, solver, win, k, carry, focals, flow_backend, update_masks, resolve_masks, progress,
+            timings):
+    """Solve one window. carry: (poses, log_depth) of its frozen frames. Returns (params, masks, im_conf,
+    [summary])."""
+    s0, o, e = win
+    sub, _ = src.window(s0, e)
+    sub, masks, self_masks = prepare_flow_and_masks(sub, kcfg, False, None, flow_backend, progress, timings)
+    with stage(timings, "init"):
+        ref = _State.of(mst_init(sub, kcfg, parity=False).params)
+    st = ref.copy()
+    nf = o - s0
+    if nf:
+        if carry is None or len(carry[0]) != nf:
+            raise AssertionError(f"window [{s0}, {e}): {nf} frozen frames, the previous window carried "
+                                 f"{0 if carry is None else len(carry[0])}")
+        st.poses[:nf], st.log_depth[:nf], st.focals[:] = carry[0], carry[1], focals
+    run = _Run(pairs=sub, cfg=kcfg, solver=solver, parity=False, ref=ref, pw0=np.zeros((sub.n_edges, 8)),
+               sig_shift=0.0, im_conf=image_confidence(sub), focal_frozen=False)
+    params, wcfg = _window_start(run, st, Window(0, nf, e - s0), sub, np.arange(sub.n_edges))
+    hold = Hold.frames(e - s0, frozen=np.arange(e - s0) < nf, focal=k > 0)
+    with stage(timings, "solve"):
+        sol, data = _solve_one(solver, params, sub, wcfg, masks, hold, progress)
+    out = [_summary(win, sub, sol, False)]
+    if self_masks and update_masks:
+        with stage(timings, "mask_update"):
+            c2w, kk, _, d = decoded(sol.params)
+            masks = global_mask_update(c2w, kk, d, sub, kcfg, masks)
+        if resolve_masks:
+            with stage(timings, "resolve"):
+                data = data._replace(static=jnp.asarray(~masks))
+                sol = run_solver(solver, sol.params, Problem(data, wcfg), hold, progress)
+            out.append(_summary(win, sub, sol, True))
+    return sol.params, masks, run.im_conf, out
+
+
+@reports_progress
+def global_align_streamed(source: PairsSource, sink, config: AlignConfig | None = None,
+                          window_size: int | None = None, overlap_ratio: float | None = None, solver=None,
+                          lm_iters: int | None = None, lm_config=None, flow_backend=None, progress: bool = True,
+                          update_masks: bool = True, resolve_masks: bool = True) -> StreamedResult:
+    """Window-wise alignment of ``source`` (module docstring); per-frame maps go to ``sink`` (`FrameArrays`,
+    `FrameFolder`: ``write(start, depths=, pts3d=, conf=, dynamic_masks=)`` then ``close(c2w=, focals=,
+    intrinsics=)``). ``solver``, ``lm_iters``, ``lm_config`` as `window.global_align_windowed`."""
+    cfg = config or AlignConfig()
+    ws = cfg.window_size if window_size is None else int(window_size)
+    ratio = cfg.window_overlap_ratio if overlap_ratio is None else float(overlap_ratio)
+    if isinstance(solver, str) and lm_config is not None and solver == "lm":
+        solver = solver_from_name("lm", lm_iters, lm_config)
+    solver = resolve_solver(solver if solver is not None else cfg.solver, False, lm_iters)
+    if not cfg.shared_focal:
+        raise NotImplementedError("window-wise alignment supports a shared focal only (AlignConfig.shared_focal)")
+    kcfg = cfg.replace(solver=None)
+    n, (h, w) = source.n_frames, source.hw
+    plan = window_plan(n, ws, ratio)
+    timings: dict[str, float] = {}
+    c2w_all, focal = np.zeros((n, 4, 4)), np.zeros(1, np.float32)
+    summaries, carry, done = [], None, 0
+    for k, win in enumerate(plan):
+        s0, o, e = win
+        with stage(timings, f"window_{k}"):
+            params, masks, im_conf, summ = _window(source, kcfg, solver, win, k, carry, focal, flow_backend,
+                                                   update_masks, resolve_masks, progress, timings)
+        summaries += summ
+        poses, logd = np.asarray(params.poses), np.asarray(params.log_depth)
+        if k == 0:
+            focal = np.asarray(params.focals).copy()
+        c2w, d, f = _decode(poses, logd, focal)  # f: the shared focal, solved in window 0 and held after
+        K = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
+        new = slice(done - s0, e - s0)  # frames no later window changes, not yet written
+        with stage(timings, "output"):
+            dn = d[new].astype(np.float32)
+            Kn = np.broadcast_to(K, (len(dn), 3, 3)).astype(np.float32)
+            sink.write(done, depths=dn, pts3d=unproject_np(dn, Kn, c2w[new].astype(np.float32)),
+                       conf=im_conf[new], dynamic_masks=masks[new])
+        c2w_all[done:e] = c2w[new]
+        done = e
+        if k + 1 < len(plan):
+            nxt = plan[k + 1].start - s0
+            carry = (poses[nxt:].copy(), logd[nxt:].copy())
+        if progress:
+            print(f"window {k + 1}/{len(plan)}: frames [{s0}, {e}), optimised [{o}, {e}), {summ[0]['pairs']} pairs, "
+                  f"{timings[f'window_{k}']:.1f}s", flush=True)
+    K = np.broadcast_to(np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]]), (n, 3, 3)).copy()
+    sink.close(c2w=c2w_all, focals=np.full(n, f), intrinsics=K)
+    return StreamedResult(c2w=c2w_all, focals=np.full(n, f), intrinsics=K, windows=summaries, timings=timings,
+                          reads=dict(getattr(source, "reads", {})))
