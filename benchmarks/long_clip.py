@@ -13,6 +13,7 @@ well under an hour; the memory bound per window scales with H*W and the per-wind
 
     python benchmarks/long_clip.py [--frames 250,500,1000] [--hw 64x96] [--window 100] [--work /tmp/monst3r_long]
     python benchmarks/long_clip.py --frames 250 --pts-f16      # pts1/pts2 rounded through float16 in the file
+    python benchmarks/long_clip.py --frames 250 --in-memory    # and window.global_align_windowed on the loaded file
 """
 
 from __future__ import annotations
@@ -31,6 +32,26 @@ import numpy as np
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))  # this checkout's monst3r_jax, also in the child process
+
+
+def child_in_memory(pairs: str, out: str, window: int, solver: str) -> int:
+    """The in-memory window driver on the whole loaded pairs file (for comparison); prints one JSON line."""
+    from monst3r_jax.align.config import AlignConfig
+    from monst3r_jax.align.pairs_io import load_pairs
+    from monst3r_jax.align.window import global_align_windowed
+
+    t0 = time.perf_counter()
+    r = global_align_windowed(load_pairs(pairs), AlignConfig(window_size=window, window_wise=True), solver=solver,
+                              progress=False, clean=False)
+    o = pathlib.Path(out)
+    o.mkdir(parents=True)
+    np.save(o / "depths.npy", r.depths)
+    np.savez(o / "cameras.npz", c2w=r.c2w, focals=r.focals, intrinsics=r.intrinsics)
+    win = [v for k, v in r.timings.items() if k.startswith("window_")]
+    print(json.dumps(dict(seconds=time.perf_counter() - t0, windows=len(win), first_window_s=win[0],
+                          later_window_s=float(np.mean(win[1:])) if len(win) > 1 else None, rows_read={},
+                          stops=[s.stop for s in r.history.solutions])), flush=True)
+    return 0
 
 
 def child(pairs: str, out: str, window: int, solver: str) -> int:
@@ -94,10 +115,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="/tmp/monst3r_long")
     ap.add_argument("--pts-f16", action="store_true", help="also align a copy with float16-rounded points")
+    ap.add_argument("--in-memory", action="store_true",
+                    help="also run the in-memory window driver (window.global_align_windowed) on the loaded file")
     ap.add_argument("--child", nargs=2, metavar=("PAIRS", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--child-in-memory", nargs=2, metavar=("PAIRS", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         return child(*args.child, args.window, args.solver)
+    if args.child_in_memory:
+        return child_in_memory(*args.child_in_memory, args.window, args.solver)
     from monst3r_jax.data.long_clip import write_long_clip
 
     h, w = (int(x) for x in args.hw.split("x"))
@@ -111,15 +137,17 @@ def main(argv=None) -> int:
         if not pairs.exists():
             info = write_long_clip(pairs, clip / "gt", n, h, w, seed=args.seed)
             print(f"wrote {pairs}: {info}", flush=True)
-        variants = [("float32", pairs)]
+        variants = [("streamed", pairs, "--child")]
+        if args.in_memory:
+            variants.append(("in-memory", pairs, "--child-in-memory"))
         if args.pts_f16:
             p16 = clip / "pairs_pts_f16.npz"
             if not p16.exists():
                 _round_pts_f16(pairs, p16)
-            variants.append(("pts f16", p16))
-        for name, path in variants:
+            variants.append(("streamed pts f16", p16, "--child"))
+        for name, path, how in variants:
             out = clip / f"out_{name.replace(' ', '_')}_{int(time.time())}"
-            proc, stdout = _time_v([sys.executable, str(HERE / "long_clip.py"), "--child", str(path), str(out),
+            proc, stdout = _time_v([sys.executable, str(HERE / "long_clip.py"), how, str(path), str(out),
                                     "--window", str(args.window), "--solver", args.solver], env)
             info = json.loads(stdout.strip().splitlines()[-1])
             m = metrics(out, clip / "gt")

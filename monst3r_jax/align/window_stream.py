@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -92,6 +93,7 @@ class FrameFolder:
             f = open(self._tmp / f"{k}.npy", "wb")  # noqa: SIM115 - kept open until close()
             np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(np.dtype(dt)),
                                                      "fortran_order": False, "shape": (n, *hw, *tail)})
+            f.flush()  # the rows go by pwrite at their offsets, past the header
             self._files[k], self._offsets[k] = f, f.tell()
 
     def write(self, start: int, **maps) -> None:
@@ -106,8 +108,6 @@ class FrameFolder:
         os.replace(self._tmp, self.folder)
 
     def abort(self) -> None:
-        import shutil
-
         for f in self._files.values():
             f.close()
         shutil.rmtree(self._tmp, ignore_errors=True)

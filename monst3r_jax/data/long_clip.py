@@ -6,10 +6,10 @@ The scene is the ``room_orbit`` layout (`data.synthetic`) with a camera orbiting
 long clip circles the room several times instead of crawling) and movers oscillating in place (their drift
 removed, so they stay in the room however long the clip). The pairs are the bench error model
 (`simulate.simulate_bench_predictions`, per directed pair from (seed, i, j)) on the graph's edges,
-simulated in order of their later frame with only the frames the open edges need rendered
-(`write_long_clip`): memory is one batch of pairs plus the images and masks (3 + 1 bytes a pixel a frame,
-kept for the file's frame arrays), and the ground truth goes to ``gt.npz`` (poses, intrinsics) and
-``gt_depth.npy`` (N, H, W) float32, also written frame by frame.
+simulated in batches in order of their later frame and written as they come (`write_long_clip`): memory is
+one batch of pairs plus the images and masks (3 + 1 bytes a pixel a frame, kept for the file's frame arrays);
+the ground truth goes to ``gt.npz`` (poses, intrinsics) and ``gt_depth.npy`` (N, H, W) float32, written
+frame by frame and read back per pair through the page cache.
 
     write_long_clip("clip.npz", "gt/", n_frames=1000, H=64, W=96)
 """
@@ -19,12 +19,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 
+from monst3r_jax.align.graph import make_pairs
+from monst3r_jax.align.pairs_writer import PairsWriter
 from monst3r_jax.data import camera_paths as paths
 from monst3r_jax.data.synthetic import SceneSpec, render_frame, scene_spec
+from monst3r_jax.simulate import bench_decode_view, bench_pair_params
 
 FRAMES_PER_UNIT = 24  # scene time advances 1/24 a frame: a 24-frame bench clip's motion per frame
 
@@ -86,12 +90,6 @@ def write_long_clip(path, gt_dir, n_frames: int, H: int = 64, W: int = 96, seed:
                     scene_graph: str = "swinstride-5-noncyclic", batch: int = 64) -> dict:
     """Write the clip's pairs to ``path`` (`pairs_writer.PairsWriter`, with the true dynamic masks) and its
     ground truth to ``gt_dir`` (module docstring). Returns a small summary (frames, edges, seconds)."""
-    import time
-
-    from monst3r_jax.align.graph import make_pairs
-    from monst3r_jax.align.pairs_writer import PairsWriter
-    from monst3r_jax.simulate import bench_decode_view, bench_pair_params
-
     t0 = time.perf_counter()
     clip = long_clip(n_frames, H, W, seed)
     gt = Path(gt_dir)
