@@ -36,6 +36,9 @@ sys.path.insert(0, str(ROOT))  # this checkout's monst3r_jax, also in the child 
 
 def child_in_memory(pairs: str, out: str, window: int, solver: str) -> int:
     """The in-memory window driver on the whole loaded pairs file (for comparison); prints one JSON line."""
+    from monst3r_jax.jit import enable_compilation_cache
+
+    enable_compilation_cache()
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
     from monst3r_jax.align.window import global_align_windowed
@@ -56,6 +59,9 @@ def child_in_memory(pairs: str, out: str, window: int, solver: str) -> int:
 
 def child(pairs: str, out: str, window: int, solver: str) -> int:
     """The measured process: stream-align ``pairs`` into ``out``; prints one JSON line."""
+    from monst3r_jax.jit import enable_compilation_cache
+
+    enable_compilation_cache()  # $MONST3R_JAX_CACHE from the parent: 'off' (cold) or the shared folder
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_source import FilePairs
     from monst3r_jax.align.window_stream import FrameFolder, global_align_streamed
@@ -115,6 +121,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="/tmp/monst3r_long")
     ap.add_argument("--pts-f16", action="store_true", help="also align a copy with float16-rounded points")
+    ap.add_argument("--cache", default="warm", choices=("warm", "cold"),
+                    help="warm: a persistent compilation cache filled by a first (unreported) window-sized run, so "
+                         "the timings are the alignment's; cold: every process compiles its programs")
     ap.add_argument("--in-memory", action="store_true",
                     help="also run the in-memory window driver (window.global_align_windowed) on the loaded file")
     ap.add_argument("--child", nargs=2, metavar=("PAIRS", "OUT"), help=argparse.SUPPRESS)
@@ -128,10 +137,15 @@ def main(argv=None) -> int:
 
     h, w = (int(x) for x in args.hw.split("x"))
     work = pathlib.Path(args.work)
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT),
+           "MONST3R_JAX_CACHE": str(work / f"xla_{h}x{w}") if args.cache == "warm" else "off"}
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     rows = []
-    for n in (int(x) for x in args.frames.split(",")):
+    sizes = [int(x) for x in args.frames.split(",")]
+    if args.cache == "warm":  # two windows (a first and a later one: their shapes and holds) fill the cache
+        sizes = [-(2 * args.window - args.window // 2)] + sizes
+    for n in sizes:
+        warmup, n = n < 0, abs(n)
         clip = work / f"n{n}_{h}x{w}"
         pairs = clip / "pairs.npz"
         if not pairs.exists():
@@ -150,6 +164,9 @@ def main(argv=None) -> int:
             proc, stdout = _time_v([sys.executable, str(HERE / "long_clip.py"), how, str(path), str(out),
                                     "--window", str(args.window), "--solver", args.solver], env)
             info = json.loads(stdout.strip().splitlines()[-1])
+            if warmup:
+                print(f"warm-up ({n} frames): {proc}", flush=True)
+                break
             m = metrics(out, clip / "gt")
             row = dict(frames=n, variant=name, **proc, **m, windows=info["windows"],
                        first_window_s=info["first_window_s"], later_window_s=info["later_window_s"],
