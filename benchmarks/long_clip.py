@@ -77,7 +77,9 @@ def child(pairs: str, out: str, window: int, solver: str) -> int:
     win = [v for k, v in r.timings.items() if k.startswith("window_")]
     print(json.dumps(dict(seconds=time.perf_counter() - t0, windows=len(win), first_window_s=win[0],
                           later_window_s=float(np.mean(win[1:])) if len(win) > 1 else None,
-                          rows_read=dict(r.reads), stops=[w["stop"] for w in r.windows])), flush=True)
+                          rows_read=dict(r.reads), stops=[w["stop"] for w in r.windows],
+                          stages={k: round(v, 2) for k, v in r.timings.items() if not k.startswith("window_")})),
+          flush=True)
     return 0
 
 
@@ -168,7 +170,7 @@ def main(argv=None) -> int:
                 print(f"warm-up ({n} frames): {proc}", flush=True)
                 break
             m = metrics(out, clip / "gt")
-            row = dict(frames=n, variant=name, **proc, **m, windows=info["windows"],
+            row = dict(frames=n, variant=name, **proc, **m, windows=info["windows"], stages=info.get("stages"),
                        first_window_s=info["first_window_s"], later_window_s=info["later_window_s"],
                        pair_rows_read=info["rows_read"].get("pts1"), load=os.getloadavg()[0])
             rows.append(row)
