@@ -2,13 +2,17 @@
 
     python benchmarks/load_model.py                    # writes the random .pth once (2.3 GB), then measures
     python benchmarks/load_model.py --runs 3 --pth /tmp/x.pth
+    python benchmarks/load_model.py --pair 288x512     # then one symmetrized pair at 288x512, as reconstruct runs it
 
 The checkpoint is written the way ``torch.save`` lays out the official file (zip of ``data.pkl`` + one stored,
 64-byte aligned record per storage; ``{'model': state_dict, 'args': Namespace(model=...)}``; the
 ``layer_rn.k`` aliases sharing their storage), from the key list of
 ``../shared/fixtures/model/full_size_params.json``, without torch. Reported per run: peak RSS of the process
 (``ru_maxrss``; the interpreter with numpy, jax and flax imported is the baseline, printed too), the RSS left after
-``load_model`` returns, the parameter bytes, and the wall time. Compare two trees by running the script with
+``load_model`` returns, the parameter bytes, and the wall time. ``--pair HxW`` then runs one symmetrized pair
+(both orders, batch 2) of random frames through ``pairwise_inference`` as ``reconstruct`` does and reports the
+process peak after it and the pair's wall time (compile included): the issue's "load_model + one 512x288 pair"
+figure, against the official PyTorch 4.8 GB for the same. Compare two trees by running the script with
 ``PYTHONPATH`` pointing at each.
 """
 
@@ -135,8 +139,17 @@ model, params = load_model(sys.argv[1])
 wall = time.perf_counter() - t
 nbytes = sum(int(np.asarray(x).nbytes) for x in jax.tree.leaves(params))
 rss_now = int(open('/proc/self/statm').read().split()[1]) * 4096 / 2**20
-print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "baseline_mb": base,
-                  "rss_after_mb": rss_now, "params_mb": nbytes / 2**20, "wall_s": wall}))
+out = {"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "baseline_mb": base,
+       "rss_after_mb": rss_now, "params_mb": nbytes / 2**20, "wall_s": wall}
+if len(sys.argv) > 2:
+    from monst3r_jax.inference import pairwise_inference
+    h, w = (int(v) for v in sys.argv[2].split("x"))
+    imgs = np.random.default_rng(0).uniform(-1, 1, (2, h, w, 3)).astype(np.float32)
+    t = time.perf_counter()
+    res = pairwise_inference(model, params, imgs, np.array([[0, 1], [1, 0]]), batch_size=2, progress=False)
+    out.update(pair_s=time.perf_counter() - t, pair_finite=bool(np.isfinite(res["pts1"]).all()),
+               peak_pair_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+print(json.dumps(out))
 """
 
 
@@ -144,25 +157,29 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pth", type=Path, default=Path(tempfile.gettempdir()) / "monst3r_full_random.pth")
     ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--pair", default=None, help="HxW: also run one symmetrized pair after the load (288x512)")
     args = ap.parse_args(argv)
     if not args.pth.exists():
         print(f"writing {args.pth} ...", flush=True)
         write_random_pth(args.pth)
     print(f"checkpoint {args.pth} ({args.pth.stat().st_size / 2**30:.2f} GiB); load average "
           f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    print("| run | peak RSS (MiB) | interpreter baseline (MiB) | RSS after load (MiB) | params (MiB) | wall (s) |")
-    print("|---|---|---|---|---|---|")
+    pair = f" | peak with one {args.pair} pair (MiB) | pair wall (s) |" if args.pair else " |"
+    print("| run | peak RSS at load (MiB) | interpreter baseline (MiB) | RSS after load (MiB) | params (MiB) | wall (s)"
+          + pair)
+    print("|---|---|---|---|---|---|" + ("---|---|" if args.pair else ""))
     for r in range(args.runs):
         # run outside the checkout so that PYTHONPATH (default: this checkout) picks the tree measured
         env = {**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH") or str(HERE.parent)}
-        out = subprocess.run([sys.executable, "-c", _CHILD, str(args.pth.absolute())], capture_output=True,
-                             text=True, env=env, cwd=tempfile.gettempdir())
+        argv = [sys.executable, "-c", _CHILD, str(args.pth.absolute())] + ([args.pair] if args.pair else [])
+        out = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
         if out.returncode:
             print(out.stderr[-3000:])
             return 1
         m = json.loads(out.stdout.strip().splitlines()[-1])
+        tail = f" {m['peak_pair_mb']:.0f} | {m['pair_s']:.1f} |" if args.pair else ""
         print(f"| {r} | {m['peak_mb']:.0f} | {m['baseline_mb']:.0f} | {m['rss_after_mb']:.0f} | "
-              f"{m['params_mb']:.0f} | {m['wall_s']:.1f} |", flush=True)
+              f"{m['params_mb']:.0f} | {m['wall_s']:.1f} |{tail}", flush=True)
     return 0
 
 

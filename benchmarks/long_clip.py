@@ -13,7 +13,7 @@ well under an hour; the memory bound per window scales with H*W and the per-wind
 
     python benchmarks/long_clip.py [--frames 250,500,1000] [--hw 64x96] [--window 100] [--work /tmp/monst3r_long]
     python benchmarks/long_clip.py --frames 250 --pts-f16      # pts1/pts2 rounded through float16 in the file
-    python benchmarks/long_clip.py --frames 250 --in-memory    # and window.global_align_windowed on the loaded file
+    python benchmarks/long_clip.py --frames 250 --in-memory    # and window-wise global_align, file in memory
 """
 
 from __future__ import annotations
@@ -39,13 +39,13 @@ def child_in_memory(pairs: str, out: str, window: int, solver: str) -> int:
     from monst3r_jax.jit import enable_compilation_cache
 
     enable_compilation_cache()
+    from monst3r_jax.align.api import global_align
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
-    from monst3r_jax.align.window import global_align_windowed
 
     t0 = time.perf_counter()
-    r = global_align_windowed(load_pairs(pairs), AlignConfig(window_size=window, window_wise=True), solver=solver,
-                              progress=False, clean=False)
+    r = global_align(load_pairs(pairs), AlignConfig(window_size=window, window_wise=True), solver=solver,
+                     progress=False, clean=False)
     o = pathlib.Path(out)
     o.mkdir(parents=True)
     np.save(o / "depths.npy", r.depths)
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
                     help="warm: a persistent compilation cache filled by a first (unreported) window-sized run, so "
                          "the timings are the alignment's; cold: every process compiles its programs")
     ap.add_argument("--in-memory", action="store_true",
-                    help="also run the in-memory window driver (window.global_align_windowed) on the loaded file")
+                    help="also run the in-memory window driver (window-wise api.global_align) on the loaded file")
     ap.add_argument("--child", nargs=2, metavar=("PAIRS", "OUT"), help=argparse.SUPPRESS)
     ap.add_argument("--child-in-memory", nargs=2, metavar=("PAIRS", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

@@ -1,10 +1,9 @@
 """Differentiating the aligned result w.r.t. the pairwise predictions: implicit adjoint at the LM optimum.
 
-``aligned_params(params0, data, cfg, lm)`` runs `lm.LMSolver` and returns its optimum ``p*`` as a
-function of ``data`` that ``jax.grad`` / ``jax.vjp`` can differentiate (w.r.t. ``pred_i``, ``pred_j``,
-``conf_i``, ``conf_j`` and, when present, ``flow_ij`` / ``flow_ji``). The solve itself is not differentiated
-(it is a Python loop with host-side acceptance tests): the gradient comes from the implicit function
-theorem at the optimum.
+``aligned_params(params0, data, cfg, lm)`` runs `lm.LMSolver` and returns its optimum ``p*`` as a function of
+``data`` that ``jax.grad`` / ``jax.vjp`` can differentiate (w.r.t. ``pred_i``, ``pred_j``, ``conf_i``, ``conf_j``
+and ``flow_ij`` / ``flow_ji`` when present). The solve itself is not differentiated (a Python loop with host-side
+acceptance tests): the gradient comes from the implicit function theorem at the optimum.
 
 Chart and gauge
 ---------------
@@ -16,7 +15,6 @@ gauge frame's pose unless held poses fix the rigid motion; sigma_0 unless the co
 physical unknown, as with frozen depths and ``norm_pw_scale=False``) and the held values. On the
 remaining coordinates ``F(z, data) = objective(p(z), data)`` has ``grad_z F(0, data) = 0`` and a positive
 definite Hessian ``H`` at a strict local minimum, so
-
     dz*/d data = -H^-1 d(grad_z F)/d data,    d L(p*)/d data = -(d grad_z F / d data)^T H^-1 (dp/dz)^T dL/dp.
 
 The held coordinates have zero derivative (as in the solver, they never move).

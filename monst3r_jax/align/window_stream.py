@@ -1,6 +1,6 @@
 """Window-wise alignment in memory bounded by the window: long videos read from a `pairs_source.PairsSource`.
 
-The windows are `window.window_plan`'s and each is solved as in `window.global_align_windowed` (default mode:
+The windows are `window.window_plan`'s and each is solved as in `api.global_align` (window-wise) (default mode:
 frozen overlap frames, free frames moved onto them by a Sim(3), pair poses re-fitted, `window._window_start`),
 but nothing global is ever built: per window, the source gives that window's pairs (`PairsSource.window`), the
 flows (if the file has none) and the self masks (if neither given nor stored) are computed on them, the MST
@@ -10,7 +10,7 @@ freezes them) go to the ``sink`` at once. What stays in memory across windows: t
 and, per frame, the 4x4 pose and the focal (~150 bytes a frame); so the peak is set by the window size, the
 resolution and the graph, not by the clip length (`benchmarks/long_clip.py`).
 
-Deviations from `global_align_windowed`, each because the global version needs the whole clip in memory:
+Deviations from `api.global_align` in window-wise mode, each because the global version needs the whole clip in memory:
 the MST init per window instead of once on the whole graph; self masks, and their update and re-solve
 (``update_masks`` / ``resolve_masks``), per window instead of from the stitched solution; the output
 confidence is the frame's max over the pairs of the window that solved it (not over all its pairs); no
@@ -38,7 +38,7 @@ from monst3r_jax.align.progress import reports_progress
 from monst3r_jax.align.solution import Problem
 from monst3r_jax.align.solvers import resolve_solver, solver_from_name
 from monst3r_jax.align.stages import _iterations, global_mask_update, prepare_flow_and_masks, run_solver, stage
-from monst3r_jax.align.window import Window, _decode, _Run, _State, _window_start, window_plan
+from monst3r_jax.align.window import Run, State, Window, _decode, _window_start, window_plan
 from monst3r_jax.geometry.unproject import unproject_np
 
 
@@ -131,7 +131,7 @@ def _window(src, kcfg, solver, win, k, carry, focals, flow_backend, update_masks
     sub, _ = src.window(s0, e)
     sub, masks, self_masks = prepare_flow_and_masks(sub, kcfg, False, None, flow_backend, progress, timings)
     with stage(timings, "init"):
-        ref = _State.of(mst_init(sub, kcfg, parity=False).params)
+        ref = State.of(mst_init(sub, kcfg, parity=False).params)
     st = ref.copy()
     nf = o - s0
     if nf:
@@ -139,9 +139,10 @@ def _window(src, kcfg, solver, win, k, carry, focals, flow_backend, update_masks
             raise AssertionError(f"window [{s0}, {e}): {nf} frozen frames, the previous window carried "
                                  f"{0 if carry is None else len(carry[0])}")
         st.poses[:nf], st.log_depth[:nf], st.focals[:] = carry[0], carry[1], focals
-    run = _Run(pairs=sub, cfg=kcfg, solver=solver, parity=False, ref=ref, pw0=np.zeros((sub.n_edges, 8)),
-               sig_shift=0.0, im_conf=image_confidence(sub), focal_frozen=False)
-    params, wcfg = _window_start(run, st, Window(0, nf, e - s0), sub, np.arange(sub.n_edges))
+    local = Window(0, nf, e - s0)
+    run = Run(pairs=sub, cfg=kcfg, solver=solver, parity=False, plan=(local,), windowed=True, ref=ref,
+              im_conf=image_confidence(sub))
+    params, wcfg = _window_start(run, st, local, sub, np.arange(sub.n_edges))
     hold = Hold.frames(e - s0, frozen=np.arange(e - s0) < nf, focal=k > 0)
     with stage(timings, "solve"):
         sol, data = _solve_one(solver, params, sub, wcfg, masks, hold, progress)
@@ -165,7 +166,7 @@ def global_align_streamed(source: PairsSource, sink, config: AlignConfig | None 
                           update_masks: bool = True, resolve_masks: bool = True) -> StreamedResult:
     """Window-wise alignment of ``source`` (module docstring); per-frame maps go to ``sink`` (`FrameArrays`,
     `FrameFolder`: ``write(start, depths=, pts3d=, conf=, dynamic_masks=)`` then ``close(c2w=, focals=,
-    intrinsics=)``). ``solver``, ``lm_iters``, ``lm_config`` as `window.global_align_windowed`."""
+    intrinsics=)``). ``solver``, ``lm_iters``, ``lm_config`` as `api.global_align` (window-wise)."""
     cfg = config or AlignConfig()
     ws = cfg.window_size if window_size is None else int(window_size)
     ratio = cfg.window_overlap_ratio if overlap_ratio is None else float(overlap_ratio)
