@@ -27,10 +27,10 @@ DEFAULT_CACHE = os.environ.get("MONST3R_VAL_CACHE", "/tmp/monst3r_validation")
 
 def select(spec: str) -> list[int]:
     """Scene indices from 'all', 'tune', 'held' or a comma list."""
-    from monst3r_jax.data.validation import N_SCENES, split
+    from monst3r_jax.data.validation import N_ALL, split
 
-    if spec in ("all", "tune", "held"):
-        return [k for k in range(N_SCENES) if spec == "all" or split(k) == spec]
+    if spec in ("all", "tune", "held"):  # 'tune' includes the extra tuning scenes (data.validation.TUNE_EXTRA)
+        return [k for k in range(N_ALL) if spec == "all" or split(k) == spec]
     return [int(x) for x in spec.split(",")]
 
 

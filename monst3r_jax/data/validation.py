@@ -15,6 +15,9 @@ direction, lateral offset) and move on the straight world line between, so they 
 camera does. ``small`` and ``large`` are rescaled until their mean per-frame coverage hits a target.
 
 ``split(k)`` is fixed by ``SPLIT_SEED``: per camera motion, two scenes for tuning and two held out.
+Indices ``N_SCENES`` .. ``N_ALL - 1`` are extra tuning scenes (``TUNE_EXTRA``, always 'tune'; the split of the
+first ``N_SCENES`` is unchanged by them): a large mover under each camera motion that the 20-scene tuning half
+has no large mover for (it has one, val12, under the truck).
 The conventions are the shared bench's (data/synthetic.py module docstring).
 
     scene = make_validation_scene(3)            # SyntheticScene, 24 frames at 144 x 256 by default
@@ -43,12 +46,16 @@ SPLIT_SEED = 20261224
 SEED_BASE = 5000  # scene k renders from seed SEED_BASE + k (the bench scenes used other seeds)
 SMALL_COVERAGE = (0.01, 0.03)
 LARGE_COVERAGE = (0.30, 0.60)
+TUNE_EXTRA = (("static", "large"), ("rotate", "large"), ("walk", "large"), ("orbit", "large"))
+N_ALL = N_SCENES + len(TUNE_EXTRA)
 
 
 def recipe(k: int) -> tuple[str, str]:
     """(camera motion, mover type) of scene k."""
-    if not 0 <= k < N_SCENES:
-        raise ValueError(f"validation scene index must be in 0..{N_SCENES - 1}, got {k}")
+    if not 0 <= k < N_ALL:
+        raise ValueError(f"validation scene index must be in 0..{N_ALL - 1}, got {k}")
+    if k >= N_SCENES:
+        return TUNE_EXTRA[k - N_SCENES]
     n_cam = len(CAMERAS)
     return CAMERAS[k % n_cam], MOVERS[(k % n_cam + k // n_cam) % len(MOVERS)]
 
@@ -56,6 +63,8 @@ def recipe(k: int) -> tuple[str, str]:
 def split(k: int) -> str:
     """'tune' or 'held': per camera motion, a fixed-seed permutation of its scenes, first half tunes."""
     cam, _ = recipe(k)
+    if k >= N_SCENES:
+        return "tune"
     same = [m for m in range(N_SCENES) if recipe(m)[0] == cam]
     perm = np.random.default_rng([SPLIT_SEED, CAMERAS.index(cam)]).permutation(len(same))
     return "tune" if same.index(k) in set(perm[: len(same) // 2].tolist()) else "held"

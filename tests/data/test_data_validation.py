@@ -17,6 +17,16 @@ def test_design_and_split_are_fixed_and_balanced():
     assert [val.split(k) for k in range(val.N_SCENES)] == [val.split(k) for k in range(val.N_SCENES)]
 
 
+def test_extra_tuning_scenes_leave_the_split_unchanged():
+    """The 20-scene split is pinned; the extra scenes are large movers, all tuning, under the four camera motions
+    that the 20-scene tuning half has no large mover for."""
+    assert [k for k in range(val.N_SCENES) if val.split(k) == "tune"] == [1, 2, 5, 9, 10, 11, 12, 13, 18, 19]
+    extra = range(val.N_SCENES, val.N_ALL)
+    assert all(val.split(k) == "tune" and val.recipe(k)[1] == "large" for k in extra)
+    tune_large = {val.recipe(k)[0] for k in range(val.N_ALL) if val.split(k) == "tune" and val.recipe(k)[1] == "large"}
+    assert tune_large == set(val.CAMERAS)
+
+
 def _tiny(k):
     return val.make_validation_scene(k, n_frames=4, H=36, W=64, ss=1)
 
