@@ -20,6 +20,14 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
   above the mover's own residual: IoU 0.00 on validation scene val12_truck_large):
   α_eff = α · max(scale e_flow, 0.5 px), β_eff = β · max(scale e_depth, 0.005). Fixed pixel thresholds cannot
   serve both a 1-frame and a 5-frame pair.
+* **two modes**: a mover over most of a map's valid pixels (a large box is textured and FB-consistent; the
+  background next to it is often not: DIS follows the dominant motion) puts the median and the 0.25 quantile
+  inside the mover's own residual mode, and the map either misses it or is taken for a failed map (validation
+  val20_static_large: 78 % of one map's valid pixels on the mover, static 2.5 px, mover 14 px, scale 13.5 px).
+  The valid residuals then have two separate modes in log e; Otsu's two-class split of a log2 histogram finds
+  the valley whatever the two shares, and where its separability eta (between-class / total variance) is above
+  ``bimodal`` = 0.7 the scale is at most the lower mode's median: the pixels that agree with the solved camera.
+  One Gaussian mode gives eta <= 2 / pi = 0.64, so unimodal maps keep the rule above.
 * **failed maps**: a map whose flow scale is above ``max_flow_scale`` (5 px) does not vote: DIS has followed
   the dominant motion there and no pixel of it is reliable (val12: every static pixel 29-50 px off at offsets
   3 and 5, correct at offset 1).
@@ -35,9 +43,10 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
 
 Defaults: α = 4, β = 4, max_offset 5, vote 0.5, smooth 5, open_iters 2 and fb_thr 1 px were chosen on the three
 24-frame bench scenes with the official final state (BENCHMARKS.md "Dynamic masks (IoU vs ground truth)");
-scale_quantile 0.25, scale_ratio 3 and max_flow_scale 5 px on the tuning half of the procedural validation set
-(`data.validation`, the default alignment's states; `benchmarks/masks_validation.py`), whose held-out half is the
-out-of-sample check. The self masks keep the median scale and let every map vote (``SELF_MASK_CONFIG``).
+scale_quantile 0.25, scale_ratio 3, max_flow_scale 5 px and bimodal 0.7 on the tuning half of the procedural
+validation set (`data.validation`, its extra large-mover scenes included; the default alignment's states;
+`benchmarks/masks_validation.py`), whose held-out half is the out-of-sample check. The self masks keep the median
+scale, one mode, and let every map vote (``SELF_MASK_CONFIG``).
 
 Memory: every (·, H, W) intermediate is per chunk of ``chunk`` edges; the accumulators are (N, H, W).
 """
@@ -69,6 +78,7 @@ class GlobalMaskConfig:
     beta: float = 4.0  # depth threshold, in units of the map's |log depth ratio| scale; 0 disables the depth cue
     scale_quantile: float = 0.25  # scale = min(median, scale_ratio x this quantile) of a map's valid residuals
     scale_ratio: float = 3.0  # inf: the median alone
+    bimodal: float = 0.7  # Otsu separability above which a map's scale is at most its lower mode's median; 1: off
     max_flow_scale: float = 5.0  # px: a map whose flow scale is above this does not vote (its flow failed)
     min_flow_scale: float = 0.5  # px: floor of the flow scale (a perfect pair must not flag sub-pixel noise)
     min_depth_scale: float = 0.005  # floor of the depth scale (relative)
@@ -89,6 +99,8 @@ class GlobalMaskConfig:
             raise ValueError(f"GlobalMaskConfig.open_iters must be >= 0, got {self.open_iters}")
         if self.chunk < 1 or self.alpha <= 0 or self.beta < 0 or not 0 <= self.vote < 1:
             raise ValueError(f"GlobalMaskConfig: need chunk >= 1, alpha > 0, beta >= 0, 0 <= vote < 1; got {self}")
+        if not 0 < self.bimodal <= 1:
+            raise ValueError(f"GlobalMaskConfig.bimodal must be in (0, 1], got {self.bimodal}")
         if not 0 < self.scale_quantile < 1 or not self.scale_ratio > 0 or not self.max_flow_scale > 0:
             raise ValueError("GlobalMaskConfig: need 0 < scale_quantile < 1, scale_ratio > 0 and max_flow_scale > 0; "
                              f"got {self}")
@@ -97,7 +109,7 @@ class GlobalMaskConfig:
 # the initial (pairwise) masks use the same test with the bench-chosen values (median scale, every map votes):
 # PairViewer geometry is noisier, and these keep them precise (BENCHMARKS.md); they give the first solve its
 # static mask
-SELF_MASK_CONFIG = GlobalMaskConfig(scale_ratio=float("inf"), max_flow_scale=float("inf"))
+SELF_MASK_CONFIG = GlobalMaskConfig(scale_ratio=float("inf"), max_flow_scale=float("inf"), bimodal=1.0)
 # pairs per PairViewer call in `pair_geometries`: its PnP-RANSAC temporaries grow with it. 2 instead of 4 lowered
 # the align process's peak (room_orbit, DIS flow running beside it) from 768-796 to 762-775 MB at the same
 # speed; the results do not depend on it (each pair is solved on its own, with its own fixed key)
@@ -152,6 +164,47 @@ def _sample(img, x, y):
     return map_coordinates(img, [y, x], order=1, mode="nearest")
 
 
+# log2 histogram of a map's residuals for the two-mode test: 5 bins per octave from floor / 32 to floor x 128
+_OTSU_BINS_PER_OCTAVE = 5
+_OTSU_OCTAVES = (-5, 7)
+
+
+def otsu_log(e, valid, floor):
+    """Two-class split (Otsu) of log2 e over the valid pixels, on a fixed log histogram relative to ``floor``.
+
+    e, valid (H, W); returns (threshold, eta): the class boundary (same unit as e) and Otsu's separability
+    eta = between-class / total variance of log e, in [0, 1]. One Gaussian mode gives at most 2 / pi = 0.64."""
+    lo, hi = _OTSU_OCTAVES
+    nb = (hi - lo) * _OTSU_BINS_PER_OCTAVE
+    t = (jnp.log2(jnp.maximum(e, 1e-30) / floor) - lo) * _OTSU_BINS_PER_OCTAVE
+    idx = jnp.clip(jnp.floor(t), 0, nb - 1).astype(jnp.int32)
+    hist = jax.ops.segment_sum(valid.astype(jnp.float32).ravel(), idx.ravel(), nb)
+    p = hist / jnp.maximum(jnp.sum(hist), 1.0)
+    c = jnp.arange(nb, dtype=jnp.float32) + 0.5
+    w = jnp.cumsum(p)
+    mu = jnp.cumsum(p * c)
+    mu_t = mu[-1]
+    var_t = jnp.sum(p * c * c) - mu_t * mu_t
+    var_b = jnp.where((w > 0) & (w < 1), (mu_t * w - mu) ** 2 / jnp.maximum(w * (1 - w), 1e-12), 0.0)
+    k = jnp.argmax(var_b)
+    thr = floor * 2.0 ** ((k + 1).astype(jnp.float32) / _OTSU_BINS_PER_OCTAVE + lo)
+    return thr, var_b[k] / jnp.maximum(var_t, 1e-12)
+
+
+def map_scale(e, valid, floor, cfg: GlobalMaskConfig):
+    """A map's static residual scale (before the floor): min(median, scale_ratio x quantile) of the valid e,
+    and, where the valid residuals have two modes (Otsu's eta > ``cfg.bimodal``), at most the median of the
+    lower mode (the pixels that agree with the solved camera, however few)."""
+    s = masked_median_nonneg(e, valid)  # the errors are >= 0 (a norm, an abs)
+    if np.isfinite(cfg.scale_ratio):
+        s = jnp.minimum(s, cfg.scale_ratio * masked_quantile_nonneg(e, valid, cfg.scale_quantile))
+    if cfg.bimodal < 1:
+        thr, eta = otsu_log(e, valid, floor)
+        low = valid & (e <= thr)
+        s = jnp.where((eta > cfg.bimodal) & (jnp.sum(low) > 0), jnp.minimum(s, masked_median_nonneg(e, low)), s)
+    return s
+
+
 def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConfig):
     """One directed map (source n, target m); all (H, W) / (3, 3) / (4, 4) / (2, H, W).
 
@@ -176,11 +229,8 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
     e_depth = jnp.abs(jnp.log(jnp.maximum(z_nm, 1e-6) / jnp.maximum(d_m, 1e-6)))
 
     n_ok = jnp.sum(valid)
-    med_f = masked_median_nonneg(e_flow, valid)  # both errors are >= 0 (a norm, an abs)
-    med_d = masked_median_nonneg(e_depth, valid)
-    if np.isfinite(cfg.scale_ratio):
-        med_f = jnp.minimum(med_f, cfg.scale_ratio * masked_quantile_nonneg(e_flow, valid, cfg.scale_quantile))
-        med_d = jnp.minimum(med_d, cfg.scale_ratio * masked_quantile_nonneg(e_depth, valid, cfg.scale_quantile))
+    med_f = map_scale(e_flow, valid, cfg.min_flow_scale, cfg)
+    med_d = map_scale(e_depth, valid, cfg.min_depth_scale, cfg)
     vote = e_flow > cfg.alpha * jnp.maximum(med_f, cfg.min_flow_scale)
     if cfg.beta > 0:
         vote = vote | (e_depth > cfg.beta * jnp.maximum(med_d, cfg.min_depth_scale))
