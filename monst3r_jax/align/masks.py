@@ -26,8 +26,10 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
   val20_static_large: 78 % of one map's valid pixels on the mover, static 2.5 px, mover 14 px, scale 13.5 px).
   The valid residuals then have two separate modes in log e; Otsu's two-class split of a log2 histogram finds
   the valley whatever the two shares, and where its separability eta (between-class / total variance) is above
-  ``bimodal`` = 0.7 the scale is at most the lower mode's median: the pixels that agree with the solved camera.
-  One Gaussian mode gives eta <= 2 / pi = 0.64, so unimodal maps keep the rule above.
+  ``bimodal`` = 0.7 and the median lies in the upper mode, the scale is at most the lower mode's median: the
+  pixels that agree with the solved camera. One Gaussian mode gives eta <= 2 / pi = 0.64, so unimodal maps keep
+  the rule above; without the median test a second static mode lowered the scale on small-mover maps (shared
+  room_orbit / street_walk IoU 0.708 / 0.671 -> 0.682 / 0.625; with it 0.695 / 0.658).
 * **failed maps**: a map whose flow scale is above ``max_flow_scale`` (5 px) does not vote: DIS has followed
   the dominant motion there and no pixel of it is reliable (val12: every static pixel 29-50 px off at offsets
   3 and 5, correct at offset 1).
@@ -201,7 +203,10 @@ def map_scale(e, valid, floor, cfg: GlobalMaskConfig):
     if cfg.bimodal < 1:
         thr, eta = otsu_log(e, valid, floor)
         low = valid & (e <= thr)
-        s = jnp.where((eta > cfg.bimodal) & (jnp.sum(low) > 0), jnp.minimum(s, masked_median_nonneg(e, low)), s)
+        # only where the median itself is in the upper mode (it holds half the valid pixels or more): below
+        # that, the quantile rule above already stays out of it and a second static mode must not lower the scale
+        two = (eta > cfg.bimodal) & (jnp.sum(low) > 0) & (masked_median_nonneg(e, valid) > thr)
+        s = jnp.where(two, jnp.minimum(s, masked_median_nonneg(e, low)), s)
     return s
 
 
