@@ -24,12 +24,10 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
   background next to it is often not: DIS follows the dominant motion) puts the median and the 0.25 quantile
   inside the mover's own residual mode, and the map either misses it or is taken for a failed map (validation
   val20_static_large: 78 % of one map's valid pixels on the mover, static 2.5 px, mover 14 px, scale 13.5 px).
-  The valid residuals then have two separate modes in log e; Otsu's two-class split of a log2 histogram finds
-  the valley whatever the two shares, and where its separability eta (between-class / total variance) is above
-  ``bimodal`` = 0.7 and the median lies in the upper mode, the scale is at most the lower mode's median: the
-  pixels that agree with the solved camera. One Gaussian mode gives eta <= 2 / pi = 0.64, so unimodal maps keep
-  the rule above; without the median test a second static mode lowered the scale on small-mover maps (shared
-  room_orbit / street_walk IoU 0.708 / 0.671 -> 0.682 / 0.625; with it 0.695 / 0.658).
+  Otsu's split of the log2 residuals (`geometry.median.otsu_log`) finds the valley whatever the two shares; where
+  its separability eta is above ``bimodal`` = 0.7 (one Gaussian mode: <= 2 / pi) and the median lies in the upper
+  mode, the scale is at most the lower mode's median, the pixels that agree with the solved camera (the median
+  test: a second static mode lowered shared room_orbit / street_walk IoU 0.708 / 0.671 -> 0.682 / 0.625).
 * **failed maps**: a map whose flow scale is above ``max_flow_scale`` (5 px) does not vote: DIS has followed
   the dominant motion there and no pixel of it is reliable (val12: every static pixel 29-50 px off at offsets
   3 and 5, correct at offset 1).
@@ -37,11 +35,10 @@ Per directed map (source frame n, target frame m, optical flow F_est = flow n->m
   valid maps that vote dynamic, box-filtered over ``smooth`` x ``smooth`` pixels (a majority filter: removes
   isolated speckles and fills pin-holes); dynamic where > ``vote``.
 * **unmeasured pixels**: where no map of frame n is FB-consistent, its in-image maps vote without the FB test.
-* **clean-up**: a 3x3 opening applied ``open_iters`` = 2 times removes structures up to 4 px wide, mostly the
-  lines along depth discontinuities where DIS smooths the flow across the occlusion boundary (bench, official
-  state: +0.01 to +0.03 IoU on every scene).
-* **edges used**: maps whose frame offset |m − n| ≤ max_offset (default 5; DIS on our bench is unreliable beyond),
-  or, for a frame that has no such map (e.g. oneref graphs), its maps with the smallest offset.
+* **clean-up**: a 3x3 opening applied ``open_iters`` = 2 times removes structures up to 4 px wide, mostly lines along
+  depth edges where DIS smooths the flow across the occlusion (bench, official state: +0.01 to +0.03 IoU).
+* **edges used**: maps with frame offset |m − n| ≤ max_offset (default 5; DIS on our bench is unreliable beyond),
+  or, for a frame with no such map (oneref graphs), its maps of the smallest offset.
 
 Defaults: α = 4, β = 4, max_offset 5, vote 0.5, smooth 5, open_iters 2 and fb_thr 1 px were chosen on the three
 24-frame bench scenes with the official final state (BENCHMARKS.md "Dynamic masks (IoU vs ground truth)");
@@ -50,8 +47,7 @@ validation set (`data.validation`, its extra large-mover scenes included; the de
 `benchmarks/masks_validation.py`), whose held-out half is the out-of-sample check. The self masks keep the median
 scale, one mode, and let every map vote (``SELF_MASK_CONFIG``).
 
-Memory: every (·, H, W) intermediate is per chunk of ``chunk`` edges; the accumulators are (N, H, W).
-"""
+Memory: every (·, H, W) intermediate is per chunk of ``chunk`` edges; the accumulators are (N, H, W)."""
 
 from __future__ import annotations
 
@@ -65,13 +61,12 @@ import numpy as np
 from jax.scipy.ndimage import map_coordinates
 
 from monst3r_jax.geometry.egoflow import HIGHEST, ego_flow
-from monst3r_jax.geometry.median import masked_median_nonneg, masked_quantile_nonneg
+from monst3r_jax.geometry.median import masked_median_nonneg, masked_quantile_nonneg, otsu_log
 from monst3r_jax.geometry.motion import flow_error_map
 from monst3r_jax.jit import tuned_jit
 
 __all__ = ["SELF_MASK_CONFIG", "GlobalMaskConfig", "GlobalMasks", "update_masks_global", "robust_self_masks",
-           "pair_geometries", "PairGeometry",
-           "mask_iou", "directed_maps"]
+           "pair_geometries", "PairGeometry", "mask_iou", "directed_maps"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,8 +104,7 @@ class GlobalMaskConfig:
 
 
 # the initial (pairwise) masks use the same test with the bench-chosen values (median scale, every map votes):
-# PairViewer geometry is noisier, and these keep them precise (BENCHMARKS.md); they give the first solve its
-# static mask
+# PairViewer geometry is noisier, and these keep them precise; they give the first solve its static mask
 SELF_MASK_CONFIG = GlobalMaskConfig(scale_ratio=float("inf"), max_flow_scale=float("inf"), bimodal=1.0)
 # pairs per PairViewer call in `pair_geometries`: its PnP-RANSAC temporaries grow with it. 2 instead of 4 lowered
 # the align process's peak (room_orbit, DIS flow running beside it) from 768-796 to 762-775 MB at the same
@@ -164,33 +158,6 @@ def directed_maps(edges, n_frames: int, max_offset: int):
 def _sample(img, x, y):
     """Bilinear sample of img (H, W) at float coords (H, W), edge-clamped."""
     return map_coordinates(img, [y, x], order=1, mode="nearest")
-
-
-# log2 histogram of a map's residuals for the two-mode test: 5 bins per octave from floor / 32 to floor x 128
-_OTSU_BINS_PER_OCTAVE = 5
-_OTSU_OCTAVES = (-5, 7)
-
-
-def otsu_log(e, valid, floor):
-    """Two-class split (Otsu) of log2 e over the valid pixels, on a fixed log histogram relative to ``floor``.
-
-    e, valid (H, W); returns (threshold, eta): the class boundary (same unit as e) and Otsu's separability
-    eta = between-class / total variance of log e, in [0, 1]. One Gaussian mode gives at most 2 / pi = 0.64."""
-    lo, hi = _OTSU_OCTAVES
-    nb = (hi - lo) * _OTSU_BINS_PER_OCTAVE
-    t = (jnp.log2(jnp.maximum(e, 1e-30) / floor) - lo) * _OTSU_BINS_PER_OCTAVE
-    idx = jnp.clip(jnp.floor(t), 0, nb - 1).astype(jnp.int32)
-    hist = jax.ops.segment_sum(valid.astype(jnp.float32).ravel(), idx.ravel(), nb)
-    p = hist / jnp.maximum(jnp.sum(hist), 1.0)
-    c = jnp.arange(nb, dtype=jnp.float32) + 0.5
-    w = jnp.cumsum(p)
-    mu = jnp.cumsum(p * c)
-    mu_t = mu[-1]
-    var_t = jnp.sum(p * c * c) - mu_t * mu_t
-    var_b = jnp.where((w > 0) & (w < 1), (mu_t * w - mu) ** 2 / jnp.maximum(w * (1 - w), 1e-12), 0.0)
-    k = jnp.argmax(var_b)
-    thr = floor * 2.0 ** ((k + 1).astype(jnp.float32) / _OTSU_BINS_PER_OCTAVE + lo)
-    return thr, var_b[k] / jnp.maximum(var_t, 1e-12)
 
 
 def map_scale(e, valid, floor, cfg: GlobalMaskConfig):

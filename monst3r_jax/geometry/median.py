@@ -6,6 +6,8 @@
 * :func:`masked_median_nonneg` (non-negative values, over the whole array, no sort): exact selection by 31
   bisection steps on the float bit patterns, ~5x faster than the sort on XLA:CPU for one (144, 256) map
   (the dynamic-mask thresholds of `align.masks`). Same ``mode`` argument.
+* :func:`otsu_log` (non-negative values, over the whole array): Otsu's two-class split of log2 x on a fixed
+  histogram, with its separability (the two-mode test of `align.masks`).
 """
 
 from __future__ import annotations
@@ -79,3 +81,30 @@ def masked_quantile_nonneg(x, valid, q: float):
     n = jnp.sum(valid)
     k = jnp.floor(q * (n - 1).astype(jnp.float32)).astype(jnp.int32)
     return jnp.where(n > 0, _kth_nonneg(bits, jnp.maximum(k, 0)), jnp.nan)
+
+
+# log2 histogram of a map's residuals for the two-mode test: 5 bins per octave from floor / 32 to floor x 128
+_OTSU_BINS_PER_OCTAVE = 5
+_OTSU_OCTAVES = (-5, 7)
+
+
+def otsu_log(e, valid, floor):
+    """Two-class split (Otsu) of log2 e over the valid pixels, on a fixed log histogram relative to ``floor``.
+
+    e, valid (H, W); returns (threshold, eta): the class boundary (same unit as e) and Otsu's separability
+    eta = between-class / total variance of log e, in [0, 1]. One Gaussian mode gives at most 2 / pi = 0.64."""
+    lo, hi = _OTSU_OCTAVES
+    nb = (hi - lo) * _OTSU_BINS_PER_OCTAVE
+    t = (jnp.log2(jnp.maximum(e, 1e-30) / floor) - lo) * _OTSU_BINS_PER_OCTAVE
+    idx = jnp.clip(jnp.floor(t), 0, nb - 1).astype(jnp.int32)
+    hist = jax.ops.segment_sum(valid.astype(jnp.float32).ravel(), idx.ravel(), nb)
+    p = hist / jnp.maximum(jnp.sum(hist), 1.0)
+    c = jnp.arange(nb, dtype=jnp.float32) + 0.5
+    w = jnp.cumsum(p)
+    mu = jnp.cumsum(p * c)
+    mu_t = mu[-1]
+    var_t = jnp.sum(p * c * c) - mu_t * mu_t
+    var_b = jnp.where((w > 0) & (w < 1), (mu_t * w - mu) ** 2 / jnp.maximum(w * (1 - w), 1e-12), 0.0)
+    k = jnp.argmax(var_b)
+    thr = floor * 2.0 ** ((k + 1).astype(jnp.float32) / _OTSU_BINS_PER_OCTAVE + lo)
+    return thr, var_b[k] / jnp.maximum(var_t, 1e-12)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from monst3r_jax.align.masks import GlobalMaskConfig, directed_maps, mask_iou, otsu_log, update_masks_global
+from monst3r_jax.align.masks import GlobalMaskConfig, directed_maps, mask_iou, update_masks_global
 
 H, W, F, Z, TX = 48, 64, 50.0, 5.0, 0.5
 S = F * TX / Z  # static disparity: camera 1 is TX to the right of camera 0 -> static flow 0->1 is (-S, 0)
@@ -92,19 +92,6 @@ def test_a_mover_over_most_of_the_valid_pixels_is_found_by_the_lower_mode():
     assert mask_iou(g.global_masks[0], obj[0]) > 0.9
     one_mode = update_masks_global(c2w, K, D, fij, fji, edges, cfg=GlobalMaskConfig(chunk=2, bimodal=1.0))
     assert not one_mode.global_masks.any() and one_mode.n_valid.sum() == 0
-
-
-def test_otsu_separability_of_one_and_two_modes():
-    """One log-normal mode: eta = 2 / pi (a Gaussian split at its mean) up to sampling (12288 samples, ~0.005)
-    and the 1/5-octave binning (bin variance / total ~ 0.2 %), below the 0.7 gate; two modes 4 octaves apart
-    with sigma 0.5 octave: eta = 4 / (4 + 0.25) ~ 0.94 whatever the shares, and the split is in the valley."""
-    rng = np.random.default_rng(0)
-    one = 2.0 ** rng.normal(0.0, 1.0, (96, 128))  # median 1 px, one octave spread
-    _, eta = otsu_log(one, np.ones_like(one, bool), 0.5)
-    assert abs(float(eta) - 2 / np.pi) < 0.02
-    two = 2.0 ** np.where(rng.random((96, 128)) < 0.8, 3.0, -1.0) * 2.0 ** rng.normal(0.0, 0.5, (96, 128))
-    thr, eta = otsu_log(two, np.ones_like(two, bool), 0.5)
-    assert float(eta) > 0.9 and 1.0 < float(thr) < 4.0
 
 
 def test_a_map_whose_flow_failed_does_not_vote():

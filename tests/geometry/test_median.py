@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from monst3r_jax.geometry.median import masked_median, masked_median_nonneg
+from monst3r_jax.geometry.median import masked_median, masked_median_nonneg, otsu_log
 
 
 def _lower(v):  # torch.nanmedian: the lower middle value
@@ -61,3 +61,16 @@ def test_masked_quantile_nonneg_is_the_lower_order_statistic():
     for q in (0.0, 0.1, 0.25, 0.5, 1.0):  # exact: a selection, no arithmetic on the values
         assert float(masked_quantile_nonneg(x, m, q)) == v[int(np.floor(q * (len(v) - 1)))], q
     assert np.isnan(float(masked_quantile_nonneg(x, np.zeros_like(m), 0.25)))
+
+
+def test_otsu_separability_of_one_and_two_modes():
+    """One log-normal mode: eta = 2 / pi (a Gaussian split at its mean) up to sampling (12288 samples, ~0.005)
+    and the 1/5-octave binning (bin variance / total ~ 0.2 %), below the 0.7 gate; two modes 4 octaves apart
+    with sigma 0.5 octave: eta = 4 / (4 + 0.25) ~ 0.94 whatever the shares, and the split is in the valley."""
+    rng = np.random.default_rng(0)
+    one = 2.0 ** rng.normal(0.0, 1.0, (96, 128))  # median 1 px, one octave spread
+    _, eta = otsu_log(one, np.ones_like(one, bool), 0.5)
+    assert abs(float(eta) - 2 / np.pi) < 0.02
+    two = 2.0 ** np.where(rng.random((96, 128)) < 0.8, 3.0, -1.0) * 2.0 ** rng.normal(0.0, 0.5, (96, 128))
+    thr, eta = otsu_log(two, np.ones_like(two, bool), 0.5)
+    assert float(eta) > 0.9 and 1.0 < float(thr) < 4.0
