@@ -127,6 +127,23 @@ class PairsData:
         return self
 
 
+def stored_npy_header(raw, info: zipfile.ZipInfo, what: str) -> tuple[int, tuple, bool, np.dtype]:
+    """The npy header of the stored (uncompressed) zip member ``info``, read from the raw file ``raw`` at its local
+    header; leaves ``raw`` at the first data byte. -> (member start, shape, fortran_order, dtype). ``what`` names
+    the member in the error."""
+    raw.seek(info.header_offset)
+    head = raw.read(30)
+    if len(head) != 30 or head[:4] != b"PK\x03\x04":
+        raise ValueError(f"{what}: bad local header")
+    name_len, extra_len = struct.unpack("<HH", head[26:30])
+    start = info.header_offset + 30 + name_len + extra_len
+    raw.seek(start)
+    version = np.lib.format.read_magic(raw)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read(raw)
+    return start, tuple(shape), fortran, dtype
+
+
 def _read_aligned(z, key: str, raw) -> np.ndarray:
     """One npz member read straight into a 64-byte aligned buffer (see utils.aligned_empty: the alignment
     then shares it with XLA:CPU instead of copying). A stored (uncompressed) member is read from its offset
@@ -139,16 +156,7 @@ def _read_aligned(z, key: str, raw) -> np.ndarray:
         return z[key]
     if info.compress_type != zipfile.ZIP_STORED:
         return z[key]
-    raw.seek(info.header_offset)
-    head = raw.read(30)
-    if len(head) != 30 or head[:4] != b"PK\x03\x04":
-        raise ValueError(f"member {key!r}: bad local header")
-    name_len, extra_len = struct.unpack("<HH", head[26:30])
-    start = info.header_offset + 30 + name_len + extra_len
-    raw.seek(start)
-    version = np.lib.format.read_magic(raw)
-    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-    shape, fortran, dtype = read(raw)
+    start, shape, fortran, dtype = stored_npy_header(raw, info, f"member {key!r}")
     if fortran or dtype.hasobject:
         return z[key]
     out = aligned_empty(shape, dtype)

@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import collections
 import os
-import struct
 import zipfile
 
 import numpy as np
 
-from monst3r_jax.align.pairs_io import PairsData
+from monst3r_jax.align.pairs_io import PairsData, stored_npy_header
 from monst3r_jax.utils import aligned_empty
 
 _EDGE_KEYS = ("pts1", "conf1", "pts2", "conf2", "flow_ij", "flow_ji")
@@ -104,16 +103,7 @@ def _members(path: str, raw) -> dict[str, _Member]:
             if info.compress_type != zipfile.ZIP_STORED:
                 raise ValueError(f"{path}: member {key!r} is compressed; FilePairs reads uncompressed saved-pairs "
                                  "files (np.savez, PairsWriter)")
-            raw.seek(info.header_offset)
-            head = raw.read(30)
-            if len(head) != 30 or head[:4] != b"PK\x03\x04":
-                raise ValueError(f"{path}: member {key!r} has a bad local header")
-            name_len, extra_len = struct.unpack("<HH", head[26:30])
-            start = info.header_offset + 30 + name_len + extra_len
-            raw.seek(start)
-            version = np.lib.format.read_magic(raw)
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, fortran, dtype = read(raw)
+            start, shape, fortran, dtype = stored_npy_header(raw, info, f"{path}: member {key!r}")
             if fortran or dtype.hasobject:
                 raise ValueError(f"{path}: member {key!r} is Fortran-ordered or holds objects")
             m = _Member(raw.tell(), tuple(shape), dtype)
