@@ -6,8 +6,6 @@ from __future__ import annotations
 import os
 import pathlib
 
-import numpy as np
-import PIL.Image
 import pytest
 
 from monst3r_jax.cli import main
@@ -22,11 +20,8 @@ def _tree(root: pathlib.Path) -> dict:
 
 
 @pytest.fixture
-def world(tmp_path):
-    clip = tmp_path / "clip"
-    clip.mkdir()
-    for i in range(3):
-        PIL.Image.fromarray(np.full((64, 96, 3), 40 * i, np.uint8)).save(clip / f"{i:03d}.png")
+def world(clip3):
+    tmp_path = clip3
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "mine.txt").write_text("the user's file")
     (tmp_path / "afile").write_text("x")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
-import PIL.Image
 import pytest
 
 from monst3r_jax.cli import main
@@ -17,11 +16,8 @@ POSE = "0 0 0 0 1 0 0 0\n"  # t x y z qw qx qy qz: identity
 
 
 @pytest.fixture
-def world(tmp_path):
-    clip = tmp_path / "clip"
-    clip.mkdir()
-    for i in range(3):
-        PIL.Image.fromarray(np.full((64, 96, 3), 40 * i, np.uint8)).save(clip / f"{i:03d}.png")
+def world(clip3):
+    tmp_path = clip3
     (tmp_path / "m2").mkdir()
     for i in range(2):
         np.save(tmp_path / "m2" / f"{i}.npy", np.zeros((64, 96)))
