@@ -42,3 +42,19 @@ def _release_compiled_programs():
     import jax
 
     jax.clear_caches()
+
+
+@pytest.fixture
+def clip3(tmp_path):
+    """tmp_path/clip: three 64x96 grey PNG frames (000.png .. 002.png, values 0, 40, 80); returns tmp_path.
+
+    Lives here, not in tests/commands/conftest.py: a second module named conftest would shadow this one for
+    the tests that import shared_path from it."""
+    import numpy as np
+    import PIL.Image
+
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i in range(3):
+        PIL.Image.fromarray(np.full((64, 96, 3), 40 * i, np.uint8)).save(clip / f"{i:03d}.png")
+    return tmp_path

@@ -67,3 +67,10 @@ def test_align_module_and_function_sizes():
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 n = node.end_lineno - node.lineno + 1
                 assert n <= MAX_FUNCTION_LINES, f"{p.name}:{node.lineno} {node.name}: {n} lines"
+
+
+def test_tests_have_one_conftest():
+    """Tests import shared_path from ``conftest``; a second conftest.py below tests/ shadows that module name
+    for every test module collected after it (the whole suite then fails to collect)."""
+    tests = pathlib.Path(__file__).resolve().parent
+    assert sorted(p.relative_to(tests).as_posix() for p in tests.rglob("conftest.py")) == ["conftest.py"]
