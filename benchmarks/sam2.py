@@ -120,13 +120,14 @@ def refine(frames: int, hw: tuple[int, int], config: str, store: str = "auto", i
     jax.block_until_ready(variables)
     rss_weights = peak_rss_mb()
     images, masks = _clip(frames, *hw)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     kw = {} if store == "auto" else {"feature_store": store}  # "auto" also runs checkouts without the option
     out = refine_dynamic_masks(model, variables, images, masks, **kw)
-    total = time.perf_counter() - t
+    total, cpu = time.perf_counter() - t, time.process_time() - cpu
     print(f"refine {config}@{model.cfg.image_size} C={model.cfg.hidden_dim} store={store} {frames} frames "
           f"{hw[0]}x{hw[1]}: {total:.1f} s ({total / frames:.2f} s/frame, compiles "
-          f"included); sam2 pixels {int(out['sam2_masks'].sum())}; peak RSS {peak_rss_mb():.0f} MB "
+          f"included; process CPU {cpu:.0f} s, the measure on a shared machine); "
+          f"sam2 pixels {int(out['sam2_masks'].sum())}; peak RSS {peak_rss_mb():.0f} MB "
           f"(weights loaded: {rss_weights:.0f} MB); load {_load()}", flush=True)
 
 
