@@ -144,8 +144,9 @@ def _terms(params: AlignParams, data: AlignData, cfg: AlignConfig, with_flow: bo
     total = align_i + align_j + cfg.temporal_smoothing_weight * temporal
     nan = jnp.float32(jnp.nan)
     if with_flow:
-        flow_i = sums[2] / jnp.where(sums[3] > 0, sums[3], jnp.nan)
-        flow_j = sums[4] / jnp.where(sums[5] > 0, sums[5], jnp.nan)
+        # a direction with no kept element (every source pixel dynamic) adds 0, not the official 0/0 = NaN
+        flow_i = jnp.where(sums[3] > 0, sums[2] / jnp.where(sums[3] > 0, sums[3], 1.0), 0.0)
+        flow_j = jnp.where(sums[5] > 0, sums[4] / jnp.where(sums[5] > 0, sums[5], 1.0), 0.0)
         flow = flow_i + flow_j
         gated = (flow > cfg.flow_loss_thre) if cfg.flow_loss_thre > 0 else jnp.bool_(False)
         flow_used = jnp.where(gated, 0.0, flow)  # gated: value 0 and no gradient, this iteration only
@@ -169,8 +170,9 @@ def objective(params: AlignParams, data: AlignData, cfg: AlignConfig, epoch=0):
     """Total loss and its terms at iteration ``epoch`` (Python int or traced scalar).
 
     Returns ``(total, terms)``, terms = align_i, align_j, temporal (unweighted), flow_i, flow_j (NaN while
-    the flow term is inactive), flow_used (the flow value added with weight flow_loss_weight; 0 if gated),
-    flow_kept_i, flow_kept_j (the flow normalisers: kept elements per direction; 0 while inactive).
+    the flow term is inactive, 0 for a direction without kept elements), flow_used (the flow value added
+    with weight flow_loss_weight; 0 if gated), flow_kept_i, flow_kept_j (the flow normalisers: kept elements
+    per direction; 0 while inactive).
     """
     if not flow_enabled(data, cfg):
         return _terms(params, data, cfg, False)

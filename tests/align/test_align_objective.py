@@ -112,3 +112,18 @@ def test_lr_schedules_vs_helpers():
     cos = CFG.replace(schedule="cosine")
     np.testing.assert_allclose([float(lr_at(cos, i)) for i in its], h["cosine_lr_at"], rtol=1e-6)
     assert CFG.flow_start_iter == 30 and CFG.replace(niter=20).flow_start_iter == 2
+
+
+def test_all_dynamic_masks_give_a_finite_objective(problem):
+    """Every pixel dynamic: no flow element is kept; the flow term adds 0 (the official divides 0 by 0) and the
+    total equals the pointmap terms alone (the flow-off objective), with finite gradients."""
+    _, fx, _ = problem
+    pairs, _ = fixture_problem()
+    data = make_align_data(pairs, CFG, dynamic_masks=np.ones(pairs.dynamic_masks.shape, bool))
+    p = fixture_state(fx, "state50")
+    total, terms = _obj(p, data, CFG, 9999)
+    off, _ = _obj(p, data, CFG, 0)
+    assert float(terms["flow_kept_i"]) == 0.0 and float(terms["flow_kept_j"]) == 0.0
+    assert float(terms["flow_i"]) == 0.0 and float(terms["flow_j"]) == 0.0
+    np.testing.assert_allclose(float(total), float(off), rtol=1e-6)
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(_grad(p, data, CFG, 9999)))

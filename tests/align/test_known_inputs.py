@@ -46,6 +46,17 @@ def test_user_masks_replace_the_computed_ones_and_reach_the_flow_term(synth):
     assert r1.losses["flow_used"] < 0.1 * r0.losses["flow_used"], (r0.losses, r1.losses)
 
 
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_all_dynamic_user_masks_align_on_the_pointmaps(synth, solver):
+    """Masks that call every pixel dynamic leave the flow term nothing: the solve runs on the pointmap terms and
+    every output is finite (the official objective turns NaN here)."""
+    n, (h, w) = synth.n_frames, synth.hw
+    res = global_align(synth, CFG.replace(niter=3), dynamic_masks=np.ones((n, h, w), bool), solver=solver,
+                       lm_iters=3, progress=False, clean=False)
+    assert np.isfinite(res.losses["total"]) and res.losses["flow_used"] == 0.0, res.losses
+    assert np.isfinite(res.c2w).all() and np.isfinite(res.depths).all() and np.isfinite(res.focals).all()
+
+
 @pytest.fixture(scope="module")
 def exact():
     return problem()
