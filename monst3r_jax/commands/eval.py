@@ -21,7 +21,8 @@
   compared with the official optimiser's results stored in the bench (DIR/table_synthetic_vs_official.md).
 * ``--masks gt`` (the official --use_gt_mask; the paper's DUSt3R-with-mask baseline) aligns with the benchmark's
   ground-truth dynamic masks instead of the estimated ones (synthetic: gt.npz; Sintel:
-  training/dynamic_label_perfect); ``--masks DIR`` with the masks in DIR/<seq>/, one file per frame.
+  training/dynamic_label_perfect); ``--masks DIR`` with the masks in DIR/<seq>/, one file per frame. As the
+  official loader does, a frame whose mask is >= 80 % dynamic is used with an empty mask.
 A sequence whose DIR/<seq>/metrics.json exists with the same settings (frames, size, solver, ...) is
 skipped (--overwrite recomputes the metrics of existing predictions). Tables: DIR/table_<benchmark>_<kind>.md/.json.
 """
@@ -148,7 +149,8 @@ class _NetworkReconstructor:
         if mask_files is not None:  # the frames' own crop (or resize) geometry, nearest sampling
             from monst3r_jax.io.mask_files import read_mask_files
 
-            masks = read_mask_files(mask_files, frames.images.shape[1:3], frames.original_sizes, a.size)
+            masks = read_mask_files(mask_files, frames.images.shape[1:3], frames.original_sizes, a.size,
+                                    official=True)
         rec = reconstruct(frames, model, params, cfg, dynamic_masks=masks)
         write_output_folder(seq_out, rec, overwrite=True, glb=False, colmap=False, report=False)
 
@@ -224,14 +226,14 @@ def _synthetic_masks(args, scene: Path):
 
     def masks(n, hw):
         from monst3r_jax.eval.runner import load_synthetic_masks
-        from monst3r_jax.io.mask_files import read_mask_folder
+        from monst3r_jax.io.mask_files import read_mask_folder, zero_mostly_dynamic
 
         if args.masks != "gt":
-            return read_mask_folder(Path(args.masks) / scene.name, n, hw, take_first=True)
+            return read_mask_folder(Path(args.masks) / scene.name, n, hw, take_first=True, official=True)
         m = load_synthetic_masks(scene)[:n]
         if m.shape[1:] != tuple(hw):
             raise ValueError(f"{scene}/gt.npz: dynamic_mask is {m.shape[1:]}, the pairs are {tuple(hw)}")
-        return m
+        return zero_mostly_dynamic(m)
 
     return masks
 

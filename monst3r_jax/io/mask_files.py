@@ -16,6 +16,7 @@ import PIL.Image
 from monst3r_jax.images import crop_image
 
 MASK_EXTS = (".png", ".npy")
+OFFICIAL_ZERO_FRACTION = 0.8  # the official loader empties a frame's mask when this much of it is dynamic
 
 
 def _read_one(path: pathlib.Path, flag: str) -> np.ndarray:
@@ -61,15 +62,26 @@ def mask_files(folder, n_frames: int, flag: str = "--masks", take_first: bool = 
     return files[:n_frames]
 
 
+def zero_mostly_dynamic(masks: np.ndarray, fraction: float = OFFICIAL_ZERO_FRACTION) -> np.ndarray:
+    """(N, H, W) bool masks with every frame whose dynamic fraction is >= ``fraction`` emptied: the official
+    ``--use_gt_mask`` loading rule (PIPELINE §2), which evaluations follow to reproduce its numbers."""
+    masks = np.asarray(masks, bool)
+    mostly = masks.reshape(len(masks), -1).mean(axis=1) >= fraction
+    return np.where(mostly[:, None, None], False, masks)
+
+
 def read_mask_files(files, hw: tuple[int, int], original_sizes=None, size: int | None = None,
-                    flag: str = "--masks") -> np.ndarray:
+                    flag: str = "--masks", official: bool = False) -> np.ndarray:
     """(N, H, W) bool dynamic masks (True = dynamic) of ``files`` (one per frame) at the working resolution
-    ``hw``; ``original_sizes`` / ``size``: as `read_mask_folder`."""
+    ``hw``; ``original_sizes`` / ``size``: as `read_mask_folder`; ``official``: `zero_mostly_dynamic` after
+    reading."""
     files = [pathlib.Path(p) for p in files]
     out = np.empty((len(files), *hw), bool)
     for i, p in enumerate(files):
         orig = original_sizes[i] if original_sizes is not None else None
         out[i] = _to_working(_read_one(p, flag), hw, orig, size)
+    if official:
+        out = zero_mostly_dynamic(out)
     if out.all():  # the flow term would average over no pixel
         where = files[0].parent if files else "(no files)"
         raise ValueError(f"{flag} {where}: every pixel of every mask is dynamic (nothing static is left)")
@@ -77,12 +89,13 @@ def read_mask_files(files, hw: tuple[int, int], original_sizes=None, size: int |
 
 
 def read_mask_folder(folder, n_frames: int, hw: tuple[int, int], original_sizes=None, size: int | None = None,
-                     flag: str = "--masks", take_first: bool = False) -> np.ndarray:
+                     flag: str = "--masks", take_first: bool = False, official: bool = False) -> np.ndarray:
     """(N, H, W) bool dynamic masks (True = dynamic) at the working resolution ``hw``.
 
     ``original_sizes``: the frames' (width, height) before resizing, with ``size`` (512 / 224) the frames'
     resize rule; a mask of that size is cropped exactly as its frame was. Raises ValueError (one line, naming
     ``flag``) on a missing folder, a wrong count (``take_first``: see `mask_files`) or an unreadable file.
+    ``official``: frames >= 80 % dynamic are emptied (`zero_mostly_dynamic`).
     """
     files = mask_files(folder, n_frames, flag, take_first)
-    return read_mask_files(files, hw, original_sizes, size, flag)
+    return read_mask_files(files, hw, original_sizes, size, flag, official)

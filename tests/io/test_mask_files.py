@@ -7,7 +7,7 @@ import PIL.Image
 import pytest
 
 from monst3r_jax.images import crop_image
-from monst3r_jax.io.mask_files import read_mask_folder
+from monst3r_jax.io.mask_files import read_mask_folder, zero_mostly_dynamic
 
 
 def test_masks_follow_the_frames_crop_and_name_order(tmp_path):
@@ -52,3 +52,19 @@ def test_bad_mask_folders_fail_in_one_line(tmp_path, case, msg):
     with pytest.raises(ValueError) as e:
         read_mask_folder(d if case != "missing" else tmp_path / "nope", 2, (4, 6))
     assert msg.format(d=d) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_official_rule_empties_frames_at_least_80_percent_dynamic(tmp_path):
+    """Frame 0: 79 of 100 pixels dynamic (kept); frame 1: exactly 80 (emptied); frame 2: all (emptied). Without
+    ``official`` the masks are as written."""
+    masks = np.zeros((3, 10, 10), bool)
+    masks[0].flat[:79] = True
+    masks[1].flat[:80] = True
+    masks[2] = True
+    for i, m in enumerate(masks):
+        np.save(tmp_path / f"{i:03d}.npy", m)
+    out = read_mask_folder(tmp_path, 3, (10, 10), official=True)
+    np.testing.assert_array_equal(out[0], masks[0])
+    assert not out[1].any() and not out[2].any()
+    np.testing.assert_array_equal(read_mask_folder(tmp_path, 3, (10, 10)), masks)
+    np.testing.assert_array_equal(zero_mostly_dynamic(masks), out)
