@@ -119,7 +119,7 @@ def _solve_pass(run: Run, start: State, masks, progress: bool, timings: dict, ta
 def _background(run: Run, st: State, geometry, masks, progress: bool, timings: dict, data):
     """`align.background`: where the solution followed a large mover (the pairwise cameras agree with its
     high-residual mode), solve again from the init with that mover masked. -> (state, [Solution], kept or None,
-    data); the state unchanged and no solutions where it did not."""
+    data, mover (N, H, W) bool or None); the state unchanged, no solutions and no mover where it did not."""
     from monst3r_jax.align.background import check_background
 
     release_memory()
@@ -127,11 +127,11 @@ def _background(run: Run, st: State, geometry, masks, progress: bool, timings: d
         c2w, k, _, d = decoded(st.params())
         chk = check_background(c2w, k, d, run.pairs.flow_ij, run.pairs.flow_ji, run.pairs.edges, geometry)
     if not chk.flipped:
-        return st, [], None, data
+        return st, [], None, data, None
     with stage(timings, "background_solve"):
         st, sols, kept, data = _solve_pass(run, run.ref.with_preset(run.preset), masks | chk.mover, progress,
                                            timings, "background_", data)
-    return st, sols, kept, data
+    return st, sols, kept, data, chk.mover
 
 
 def _update_masks(run: Run, st: State, init_masks, timings: dict) -> np.ndarray:
@@ -176,7 +176,8 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
     trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
     static mask (on the three 24-frame bench scenes it lowers both ATE and AbsRel; `benchmarks/align_e2e.py`).
     Before the update (whole-video plan), `align.background` checks with the pairwise cameras that the solution
-    did not follow a large mover; where it did, the solver first runs again from the init with that mover masked.
+    did not follow a large mover; where it did, the solver first runs again from the init with that mover masked,
+    and the mover joins the self masks in the update.
 
     ``mask_refiner`` (e.g. ``monst3r_jax.sam2.refiner.SAM2MaskRefiner``): called as
     ``mask_refiner(images (N, H, W, 3) uint8, masks (N, H, W) bool) -> (refined, sam2_only)`` on the whole clip's
@@ -206,11 +207,15 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
         st, sols, kept, data = _solve_pass(run, ref.with_preset(preset), masks, progress, timings)
     init_masks = solved_masks = masks
     if self_masks and update_masks and not parity:
+        known = init_masks
         if geometry is not None and not windowed:
-            st, more, fixed, data = _background(run, st, geometry, init_masks, progress, timings, data)
+            st, more, fixed, data, mover = _background(run, st, geometry, init_masks, progress, timings, data)
             sols, kept = sols + more, fixed or kept
+            # the corrected camera's residual test can miss the mover that the first camera followed (val21:
+            # IoU 0.007 without it, 0.773 with it, `benchmarks/masks_validation.py --scenes 21`)
+            known = init_masks if mover is None else init_masks | mover
         del geometry
-        masks = _update_masks(run, st, init_masks, timings)
+        masks = _update_masks(run, st, known, timings)
         if resolve_masks:
             release_memory()
             with stage(timings, "resolve"):

@@ -21,7 +21,8 @@ gives the camera. It is noisier than the global solution but does not follow the
 The clip is **flipped** when it has at least ``min_maps`` two-mode maps and the median of their r is above
 log(``flip_ratio``). Then the mover is the global low mode: per frame, the fraction of its two-mode maps whose
 low mode holds the pixel, box-filtered (``smooth``), above ``vote``, opened (``open_iters``) as in
-`align.masks`; `align.api.global_align` re-solves with it masked before the usual mask update.
+`align.masks`; `align.api.global_align` then solves again from the init with it masked, and the usual mask update
+ORs it into the self masks (the corrected camera's residual test alone can miss it: val21 IoU 0.007, with it 0.773).
 
 ``flip_ratio`` = 1.5 and ``min_maps`` = 8 were chosen on the tuning half of the validation set (`data.validation`,
 its extra scenes included) and the three shared bench scenes, from the default alignment's first-solve states

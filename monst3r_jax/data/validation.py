@@ -17,7 +17,8 @@ camera does. ``small`` and ``large`` are rescaled until their mean per-frame cov
 ``split(k)`` is fixed by ``SPLIT_SEED``: per camera motion, two scenes for tuning and two held out.
 Indices ``N_SCENES`` .. ``N_ALL - 1`` are extra tuning scenes (``TUNE_EXTRA``, always 'tune'; the split of the
 first ``N_SCENES`` is unchanged by them): a large mover under each camera motion that the 20-scene tuning half
-has no large mover for (it has one, val12, under the truck).
+has no large mover for (it has one, val12, under the truck), then three more large movers (static, rotate, orbit
+cameras: the cases where the first solve can follow the mover, `align.background`), seeds 5024-5026.
 The conventions are the shared bench's (data/synthetic.py module docstring).
 
     scene = make_validation_scene(3)            # SyntheticScene, 24 frames at 144 x 256 by default
@@ -46,7 +47,8 @@ SPLIT_SEED = 20261224
 SEED_BASE = 5000  # scene k renders from seed SEED_BASE + k (the bench scenes used other seeds)
 SMALL_COVERAGE = (0.01, 0.03)
 LARGE_COVERAGE = (0.30, 0.60)
-TUNE_EXTRA = (("static", "large"), ("rotate", "large"), ("walk", "large"), ("orbit", "large"))
+TUNE_EXTRA = (("static", "large"), ("rotate", "large"), ("walk", "large"), ("orbit", "large"),
+              ("static", "large"), ("rotate", "large"), ("orbit", "large"))
 N_ALL = N_SCENES + len(TUNE_EXTRA)
 
 

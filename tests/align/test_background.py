@@ -91,7 +91,8 @@ def test_bad_input_is_named(scene):
 
 def test_global_align_solves_again_from_the_init_with_the_mover_masked(monkeypatch):
     """The driver's hook: a flipped check re-solves from the init with self masks | mover, then the usual update
-    and re-solve follow from that solution (check faked; 6 x 10 pixels, one LM iteration per solve)."""
+    (the mover OR-ed in) and re-solve follow from that solution (check faked; 6 x 10 pixels, one LM iteration
+    per solve)."""
     from lm_synth import problem
 
     from monst3r_jax.align import api, background
@@ -121,4 +122,6 @@ def test_global_align_solves_again_from_the_init_with_the_mover_masked(monkeypat
     np.testing.assert_array_equal(passes[0][1], self_masks)
     np.testing.assert_array_equal(passes[1][1], self_masks | mover)
     np.testing.assert_array_equal(passes[1][0], passes[0][0])  # from the init again, not from the first solve
-    np.testing.assert_array_equal(res.init_dynamic_masks, self_masks)  # the mover is not OR-ed into the result
+    assert np.all(passes[2][1] >= (self_masks | mover))  # the update ORs the mover into the self masks
+    np.testing.assert_array_equal(res.dynamic_masks, passes[2][1])
+    np.testing.assert_array_equal(res.init_dynamic_masks, self_masks)
