@@ -6,7 +6,8 @@ scene of ``benchmarks/validation_scenes.py``'s cache, in one process, scene afte
 the IoU (precision / recall) of ``AlignResult.dynamic_masks`` against the ground-truth movers (pooled over all
 (N, H, W) pixels, as benchmarks/masks.py and align_e2e.py), the IoU of the self masks alone, ATE (Sim(3),
 `eval.pose.pose_metrics`), AbsRel (median scale, max depth 70, `eval.depth.depth_metrics`) and the first solve's
-`align.background` statistic (median log ratio r over its two-mode maps; 'flipped': solved again), then the median
+`align.large_movers` statistic (share of the pairwise maps with two residual modes; 'large': the mover OR-ed into the
+self masks), then the median
 and minimum IoU per half (``tune`` / ``held``, `data.validation.split`). ``--bench`` adds shared bench scenes
 (their pairs are exported with ``shared/bench/tools/export_pairs.py --flow`` into ``--pairs-dir``).
 
@@ -81,14 +82,15 @@ def geometry_metrics(c2w, depths, gt) -> dict:
 
 def run_align(name, pairs_path, gt, state_dir) -> dict:
     """The default alignment on one scene; optionally records what the mask update saw."""
-    from monst3r_jax.align import api, background
+    from monst3r_jax.align import api, large_movers
     from monst3r_jax.align import masks as masks_mod
     from monst3r_jax.align.config import AlignConfig
     from monst3r_jax.align.pairs_io import load_pairs
 
     pairs = load_pairs(pairs_path)
     seen: dict = {}
-    orig_update, orig_geo, orig_check = api.global_mask_update, masks_mod.pair_geometries, background.check_background
+    orig_update, orig_geo = api.global_mask_update, masks_mod.pair_geometries
+    orig_check = large_movers.large_mover_masks
 
     def update(c2w, k, d, pairs_, cfg, init_masks):
         seen.update(c2w=np.asarray(c2w), K=np.asarray(k), depths=np.asarray(d), init_masks=np.asarray(init_masks))
@@ -101,22 +103,22 @@ def run_align(name, pairs_path, gt, state_dir) -> dict:
 
     def check(*a, **kw):
         c = orig_check(*a, **kw)
-        seen["background"] = dict(flipped=c.flipped, log_ratio=round(c.log_ratio, 3), n_two_mode=c.n_two_mode)
+        seen["large_mover"] = dict(found=c.found, share=round(c.share, 3), n_two_mode=c.n_two_mode)
         return c
 
     api.global_mask_update = update  # the name api's driver calls
     masks_mod.pair_geometries = geo
-    background.check_background = check
+    large_movers.large_mover_masks = check
     try:
         t = time.perf_counter()
         res = api.global_align(pairs, AlignConfig(), solver="lm", progress=False, clean=False)
         wall = time.perf_counter() - t
     finally:
         api.global_mask_update, masks_mod.pair_geometries = orig_update, orig_geo
-        background.check_background = orig_check
+        large_movers.large_mover_masks = orig_check
     row = dict(masks=prf(res.dynamic_masks, gt["dynamic_mask"]), self_masks=prf(res.init_dynamic_masks,
                gt["dynamic_mask"]), wall_s=round(wall, 1), stages={k: round(v, 1) for k, v in res.timings.items()},
-               background=seen.get("background"), **geometry_metrics(res.c2w, res.depths, gt))
+               large_mover=seen.get("large_mover"), **geometry_metrics(res.c2w, res.depths, gt))
     if state_dir:
         g = seen.get("geometry")
         np.savez(pathlib.Path(state_dir) / f"{name}.npz", c2w=seen["c2w"], K=seen["K"], depths=seen["depths"],
@@ -193,13 +195,13 @@ def main(argv=None):
                  coverage=float(gt["dynamic_mask"].mean()), **r)
         rows.append(r)
         print(json.dumps(r), flush=True)
-    print("\n| scene | split | coverage % | IoU (P / R) | self-mask IoU | ATE | AbsRel | wall s | background r |")
+    print("\n| scene | split | coverage % | IoU (P / R) | self-mask IoU | ATE | AbsRel | wall s | two-mode share |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         m = r["masks"]
         geo = (f"{r['ate']:.4f} | {r['absrel']:.4f} | {r['wall_s']}" if "ate" in r else "- | - | -")
-        b = r.get("background")
-        geo += f" | {b['log_ratio']:+.2f}{' flipped' if b['flipped'] else ''}" if b else " | -"
+        b = r.get("large_mover")
+        geo += f" | {b['share']:.2f}{' large' if b['found'] else ''}" if b else " | -"
         print(f"| {r['scene']} | {r['split']} | {100 * r['coverage']:.1f} | {m['iou']:.3f} ({m['precision']:.2f} / "
               f"{m['recall']:.2f}) | {r['self_masks']['iou']:.3f} | {geo} |")
     s = summary(rows)

@@ -69,10 +69,9 @@ def _configure(pairs: PairsData, cfg: AlignConfig, solver, parity: bool, lm_iter
 
 def _prepare(pairs, cfg, parity, dynamic_masks, flow_backend, mask_refiner, progress, timings):
     """Flows, masks and (``mask_refiner``, self masks only) their SAM2 refinement, on the whole clip.
-    -> (pairs, (N, H, W) bool masks, whether they are self masks, SAM2-only masks or None, the self masks'
-    PairViewer geometry or None)."""
-    pairs, masks, self_masks, geometry = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend,
-                                                                progress, timings)
+    -> (pairs, (N, H, W) bool masks, whether they are self masks, SAM2-only masks or None)."""
+    pairs, masks, self_masks = prepare_flow_and_masks(pairs, cfg, parity, dynamic_masks, flow_backend, progress,
+                                                      timings)
     n, (h, w) = pairs.n_frames, pairs.hw
     if masks.shape != (n, h, w):
         raise ValueError(f"dynamic_masks must be ({n}, {h}, {w}), got {masks.shape}")
@@ -81,7 +80,7 @@ def _prepare(pairs, cfg, parity, dynamic_masks, flow_backend, mask_refiner, prog
         with stage(timings, "sam2"):
             masks, sam2_masks = mask_refiner(pairs.images, masks)
         release(cfg)
-    return pairs, masks, self_masks, sam2_masks, geometry
+    return pairs, masks, self_masks, sam2_masks
 
 
 def _initialise(pairs, cfg, parity, init_params, known_focal, known_c2w, timings) -> State:
@@ -114,24 +113,6 @@ def _solve_pass(run: Run, start: State, masks, progress: bool, timings: dict, ta
                 print(f"window {k + 1}/{len(run.plan)}: frames [{s0}, {e}), optimised [{o}, {e}), "
                       f"{sol.params.pw_poses.shape[0]} pairs, {timings[name]:.1f}s", flush=True)
     return st, sols, kept, data
-
-
-def _background(run: Run, st: State, geometry, masks, progress: bool, timings: dict, data):
-    """`align.background`: where the solution followed a large mover (the pairwise cameras agree with its
-    high-residual mode), solve again from the init with that mover masked. -> (state, [Solution], kept or None,
-    data, mover (N, H, W) bool or None); the state unchanged, no solutions and no mover where it did not."""
-    from monst3r_jax.align.background import check_background
-
-    release_memory()
-    with stage(timings, "background"):
-        c2w, k, _, d = decoded(st.params())
-        chk = check_background(c2w, k, d, run.pairs.flow_ij, run.pairs.flow_ji, run.pairs.edges, geometry)
-    if not chk.flipped:
-        return st, [], None, data, None
-    with stage(timings, "background_solve"):
-        st, sols, kept, data = _solve_pass(run, run.ref.with_preset(run.preset), masks | chk.mover, progress,
-                                           timings, "background_", data)
-    return st, sols, kept, data, chk.mover
 
 
 def _update_masks(run: Run, st: State, init_masks, timings: dict) -> np.ndarray:
@@ -175,9 +156,6 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
     file) and ``update_masks``, they are updated with the global solution after the solve (given masks are
     trusted as they are); ``resolve_masks`` then runs the solver once more from its result with the updated
     static mask (on the three 24-frame bench scenes it lowers both ATE and AbsRel; `benchmarks/align_e2e.py`).
-    Before the update (whole-video plan), `align.background` checks with the pairwise cameras that the solution
-    did not follow a large mover; where it did, the solver first runs again from the init with that mover masked,
-    and the mover joins the self masks in the update.
 
     ``mask_refiner`` (e.g. ``monst3r_jax.sam2.refiner.SAM2MaskRefiner``): called as
     ``mask_refiner(images (N, H, W, 3) uint8, masks (N, H, W) bool) -> (refined, sam2_only)`` on the whole clip's
@@ -196,8 +174,8 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
                                                            preset, known_focal, known_c2w)
     cfg = cfg.replace(solver=None)  # what the kernels see: the solver is not part of their programs
     timings: dict[str, float] = {}
-    pairs, masks, self_masks, sam2_masks, geometry = _prepare(pairs, cfg, parity, dynamic_masks, flow_backend,
-                                                              mask_refiner, progress, timings)
+    pairs, masks, self_masks, sam2_masks = _prepare(pairs, cfg, parity, dynamic_masks, flow_backend, mask_refiner,
+                                                    progress, timings)
     ref = _initialise(pairs, cfg, parity, init_params, known_focal, known_c2w, timings)
     windowed = cfg.window_wise or preset is not None
     run = Run(pairs=pairs, cfg=cfg, solver=solver, parity=parity, plan=tuple(plan), windowed=windowed, ref=ref,
@@ -207,15 +185,7 @@ def global_align(pairs: PairsData, config: AlignConfig | None = None, solver=Non
         st, sols, kept, data = _solve_pass(run, ref.with_preset(preset), masks, progress, timings)
     init_masks = solved_masks = masks
     if self_masks and update_masks and not parity:
-        known = init_masks
-        if geometry is not None and not windowed:
-            st, more, fixed, data, mover = _background(run, st, geometry, init_masks, progress, timings, data)
-            sols, kept = sols + more, fixed or kept
-            # the corrected camera's residual test can miss the mover that the first camera followed (val21:
-            # IoU 0.007 without it, 0.773 with it, `benchmarks/masks_validation.py --scenes 21`)
-            known = init_masks if mover is None else init_masks | mover
-        del geometry
-        masks = _update_masks(run, st, known, timings)
+        masks = _update_masks(run, st, init_masks, timings)
         if resolve_masks:
             release_memory()
             with stage(timings, "resolve"):

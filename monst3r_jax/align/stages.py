@@ -98,12 +98,11 @@ def _finish_flow(pairs: PairsData, flow_job, flow_backend, progress: bool, timin
 def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dynamic_masks, flow_backend,
                            progress: bool, timings: dict):
     """The stages before the init: optical flow (if the flow term is on and the pairs have none) and the self
-    dynamic masks (official min-max ones in parity mode, ``align.masks.robust_self_masks`` otherwise) unless
-    masks are given or stored in the pairs.
+    dynamic masks (official min-max ones in parity mode, ``align.masks.robust_self_masks`` otherwise, with
+    ``align.large_movers.large_mover_masks`` OR-ed in) unless masks are given or stored in the pairs.
 
-    Returns ``(pairs with flows, (N, H, W) bool masks, whether they are self masks, the robust self masks'
-    `align.masks.PairGeometry` or None)`` (its depths kept in float16, for `align.background`); adds the stage
-    times 'dynamic_masks', 'flow' (the flow's own time) and, with the flow thread, 'flow_wait' to ``timings``."""
+    Returns ``(pairs with flows, (N, H, W) bool masks, whether they are self masks)``; adds the stage times
+    'dynamic_masks', 'flow' (the flow's own time) and, with the flow thread, 'flow_wait' to ``timings``."""
     use_flow = cfg.flow_loss_weight > 0
     self_masks = dynamic_masks is None and pairs.dynamic_masks is None and use_flow
     geometry = None
@@ -127,25 +126,28 @@ def prepare_flow_and_masks(pairs: PairsData, cfg: AlignConfig, parity: bool, dyn
         report("stage", name="flow", state="end", seconds=timings["flow"])
         release_memory()
     if dynamic_masks is not None:
-        return pairs, np.asarray(dynamic_masks, bool), self_masks, None
+        return pairs, np.asarray(dynamic_masks, bool), self_masks
     if pairs.dynamic_masks is not None:
-        return pairs, np.asarray(pairs.dynamic_masks, bool), self_masks, None
+        return pairs, np.asarray(pairs.dynamic_masks, bool), self_masks
     if not self_masks:
-        return pairs, np.zeros((pairs.n_frames, *pairs.hw), bool), self_masks, None
+        return pairs, np.zeros((pairs.n_frames, *pairs.hw), bool), self_masks
     with stage(timings, "dynamic_masks"):
         if parity:  # the official min-max maps with OpenCV's PnP (the JAX RANSAC samples differently)
             dynamic_masks = compute_dynamic_masks(pairs, cfg, normalise="minmax", pnp="cv2")
         else:
+            from monst3r_jax.align.large_movers import large_mover_masks
+
             if geometry is None:
                 geometry = pair_geometries(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
                                            min(mask_cfg.chunk, PAIR_VIEWER_CHUNK), min_conf_thr=cfg.min_conf_thr)
             dynamic_masks = robust_self_masks(pairs.pts1, pairs.conf1, pairs.pts2, pairs.conf2, pairs.edges,
                                               pairs.flow_ij, pairs.flow_ji, pairs.n_frames, mask_cfg,
                                               min_conf_thr=cfg.min_conf_thr, geometry=geometry)
-            geometry = geometry._replace(depth_i=geometry.depth_i.astype(np.float16),
-                                         depth_j=geometry.depth_j.astype(np.float16))
+            # a mover over half of the maps' pixels is the pairwise cameras' upper residual mode (align.large_movers)
+            large = large_mover_masks(pairs.flow_ij, pairs.flow_ji, pairs.edges, pairs.n_frames, geometry)
+            dynamic_masks = dynamic_masks | large.mask
     release(cfg)  # the PairViewer / PnP / mask programs are not used again
-    return pairs, np.asarray(dynamic_masks, bool), self_masks, geometry
+    return pairs, np.asarray(dynamic_masks, bool), self_masks
 
 
 def global_mask_update(c2w, K, depths, pairs: PairsData, cfg: AlignConfig, init_masks) -> np.ndarray:

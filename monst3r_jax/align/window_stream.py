@@ -129,7 +129,7 @@ def _window(src, kcfg, solver, win, k, carry, focals, flow_backend, update_masks
     [summary])."""
     s0, o, e = win
     sub, _ = src.window(s0, e)
-    sub, masks, self_masks, _ = prepare_flow_and_masks(sub, kcfg, False, None, flow_backend, progress, timings)
+    sub, masks, self_masks = prepare_flow_and_masks(sub, kcfg, False, None, flow_backend, progress, timings)
     with stage(timings, "init"):
         ref = State.of(mst_init(sub, kcfg, parity=False).params)
     st = ref.copy()

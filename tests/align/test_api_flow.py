@@ -34,7 +34,7 @@ def test_threaded_flow_equals_the_sequential_stages():
     pairs = _pairs()
     assert pairs.flow_ij is None
     timings = {}
-    got, masks, self_masks, _ = prepare_flow_and_masks(pairs, AlignConfig(), False, None, None, False, timings)
+    got, masks, self_masks = prepare_flow_and_masks(pairs, AlignConfig(), False, None, None, False, timings)
     assert self_masks and {"dynamic_masks", "flow"} <= set(timings)
     fij, fji = DISFlow(progress=False)(pairs.images, pairs.edges)
     np.testing.assert_array_equal(got.flow_ij, fij)
@@ -42,7 +42,7 @@ def test_threaded_flow_equals_the_sequential_stages():
     assert np.abs(np.asarray(got.flow_ij, np.float32)).max() > 0.5  # real flows, not zeros
     # the same flows given up front: masks from the one-shot path (geometry computed inside the votes)
     given = dataclasses.replace(pairs, flow_ij=fij, flow_ji=fji)
-    _, ref_masks, _, _ = prepare_flow_and_masks(given, AlignConfig(), False, None, None, False, {})
+    _, ref_masks, _ = prepare_flow_and_masks(given, AlignConfig(), False, None, None, False, {})
     np.testing.assert_array_equal(masks, ref_masks)
 
 

@@ -159,7 +159,7 @@ def test_sam2_refinement_runs_on_the_whole_clip_before_the_windows(synth, monkey
     n, (h, w) = pairs.n_frames, pairs.hw
     self_masks = np.zeros((n, h, w), bool)
     self_masks[:, :2] = True
-    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, self_masks, True, None))  # as if computed
+    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, self_masks, True))  # as if computed
     seen, calls = [], []
     real = window.make_align_data
     monkeypatch.setattr(window, "make_align_data", lambda sub, cfg, dynamic_masks: seen.append(dynamic_masks.copy())

@@ -34,7 +34,7 @@ def _staged(monkeypatch, self_masks: bool):
     masks = np.zeros((3, 4, 6), bool)
     masks[:, :2, :3] = True
     seen = {}
-    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, masks, self_masks, None))
+    monkeypatch.setattr(api, "prepare_flow_and_masks", lambda p, *a, **k: (p, masks, self_masks))
     monkeypatch.setattr(api, "_initialise", lambda *a, **k: SimpleNamespace(with_preset=lambda preset: None))
 
     def capture(run, start, masks, *a, **k):
