@@ -15,6 +15,7 @@ ALLOWED_CYCLES: set[tuple[str, ...]] = set()  # none: every layer imports one wa
 LATE_ALLOWED = {
     # align: the mask programs, the flow backend and the clean-up load only when the configuration asks for them
     ("monst3r_jax.align.stages", "monst3r_jax.align.masks"): "the self-mask programs load only when masks are made",
+    ("monst3r_jax.align.stages", "monst3r_jax.align.large_movers"): "the large-mover programs load only with masks",
     ("monst3r_jax.align.stages", "monst3r_jax.cleanup"): "the clean-up loads only with clean_depth",
     ("monst3r_jax.align.stages", "monst3r_jax.flow"): "cv2 (DIS flow) loads only when flows must be computed",
     ("monst3r_jax.align.stages", "monst3r_jax.geometry.motion"): "the motion masks load only when masks are made",

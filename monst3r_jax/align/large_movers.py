@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.ndimage import map_coordinates
 
+from monst3r_jax.align.masks import directed_maps
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.median import otsu_log
 from monst3r_jax.geometry.motion import check_symmetric_edges, flow_error_map
@@ -138,8 +139,6 @@ def large_mover_masks(flow_ij, flow_ji, edges, n_frames: int, geometry,
     """The upper residual mode of the pairwise cameras, where most maps have two modes. Flows (E, 2, H, W) of
     edges (E, 2) in the symmetrised make_pairs layout (edge e + E/2 = reverse of e); geometry: the
     `align.masks.PairGeometry` of the E/2 forward edges (each pair's PairViewer, its world one of the two)."""
-    from monst3r_jax.align.masks import directed_maps
-
     cfg = cfg or LargeMoverConfig()
     fwd = check_symmetric_edges(edges)
     half = len(fwd)
