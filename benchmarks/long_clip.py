@@ -90,7 +90,8 @@ def _time_v(cmd: list[str], env: dict) -> tuple[dict, str]:
     rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr).group(1)) / 1024
     wall = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): ([\d:.]+)", p.stderr).group(1)
     secs = sum(float(x) * 60**i for i, x in enumerate(reversed(wall.split(":"))))
-    return dict(peak_rss_mb=rss, wall_s=secs), p.stdout
+    cpu = sum(float(re.search(rf"{k} time \(seconds\): ([\d.]+)", p.stderr).group(1)) for k in ("User", "System"))
+    return dict(peak_rss_mb=rss, wall_s=secs, cpu_s=cpu), p.stdout
 
 
 def metrics(out: pathlib.Path, gt: pathlib.Path) -> dict:
@@ -175,12 +176,13 @@ def main(argv=None) -> int:
                        pair_rows_read=info["rows_read"].get("pts1"), load=os.getloadavg()[0])
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print("\n| frames | pairs | windows | peak RSS (MB) | wall (s) | later window (s) | ATE | AbsRel (s) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("\n| frames | pairs | windows | peak RSS (MB) | wall (s) | CPU user+sys (s) | later window (s) | ATE | "
+          "AbsRel (s) | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['frames']} {r['variant']} | {r['pair_rows_read']} read | {r['windows']} | "
-              f"{r['peak_rss_mb']:.0f} | {r['wall_s']:.0f} | {r['later_window_s'] or 0:.1f} | {r['ate']:.4f} | "
-              f"{r['absrel_s']:.4f} |")
+              f"{r['peak_rss_mb']:.0f} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['later_window_s'] or 0:.1f} | "
+              f"{r['ate']:.4f} | {r['absrel_s']:.4f} | {r['load']:.1f} |")
     return 0
 
 
