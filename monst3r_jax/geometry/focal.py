@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
 from monst3r_jax.geometry.camera import pixel_grid
@@ -52,11 +53,15 @@ def estimate_focal_knowing_depth(
         dot_rp = jnp.sum(r * pix, -1)
         dot_rr = jnp.sum(r * r, -1)
         f = jnp.mean(dot_rp, 1) / jnp.mean(dot_rr, 1)
-        for _ in range(n_iter):
+
+        def irls(_, f):
             res = pix - f[:, None, None] * r
             dis = jnp.sqrt(jnp.sum(res * res, -1))
             w = 1.0 / jnp.maximum(dis, 1e-8)
-            f = jnp.mean(w * dot_rp, 1) / jnp.mean(w * dot_rr, 1)
+            return jnp.mean(w * dot_rp, 1) / jnp.mean(w * dot_rr, 1)
+
+        # a loop, not n_iter unrolled copies: the PairViewer program compiles faster, runs the same
+        f = jax.lax.fori_loop(0, n_iter, irls, f)
     else:
         raise ValueError(f"estimate_focal_knowing_depth: mode must be 'weiszfeld' or 'median', got {mode!r}")
     fb = focal_base(H, W)

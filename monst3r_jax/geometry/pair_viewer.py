@@ -184,6 +184,12 @@ def pair_viewer(pred1_pts, pred1_conf, pred2_pts, pred2_conf, pnp="jax", min_con
     )
 
 
-@functools.partial(tuned_jit, static_argnames=("min_conf_thr",), persist=True)
+# XLA:CPU's older loop emitters for this program of many small fusions: ~40 % less compile CPU and ~85 % less
+# compile memory than the MLIR fusion emitters (~50 vs ~370 MB: the cold process's peak), for ~10 ms more per call
+# (`python benchmarks/compile_profile.py`)
+_PV_CPU = {"xla_cpu_use_fusion_emitters": False}
+
+
+@functools.partial(tuned_jit, static_argnames=("min_conf_thr",), extra_cpu_options=_PV_CPU, persist=True)
 def _pair_viewer_jit(p1, c1, p2, c2, min_conf_thr):
     return pair_viewer(p1, c1, p2, c2, pnp="jax", min_conf_thr=min_conf_thr)

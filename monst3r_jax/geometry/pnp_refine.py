@@ -329,19 +329,27 @@ def refine_rounds(R, t, fit, select, rounds: int, min_keep: float):
     """The rounds of every refiner: ``rounds`` x (a refit on the current inliers, their re-selection).
 
     ``select(R, t, last)`` -> (inlier mask (K,) bool, count () int32, aux): aux is what the next refit may
-    reuse (None when ``last``, the final selection); ``fit(R, t, mask, aux)`` -> (R2, t2, ok). A round is
-    kept when its fit is finite (``ok``), the round started with >= 6 inliers and it keeps at least
+    reuse (None when ``last``, the final selection, or always); ``fit(R, t, mask, aux)`` -> (R2, t2, ok). A round
+    is kept when its fit is finite (``ok``), the round started with >= 6 inliers and it keeps at least
     ``min_keep`` of them: cv2 keeps its refit unconditionally; requiring no lost inlier (min_keep 1) rejected
-    refits that only dropped a few near-threshold points. Returns (R, t, mask, count)."""
+    refits that only dropped a few near-threshold points. Returns (R, t, mask, count).
+
+    The rounds are a ``lax.fori_loop`` (one traced round instead of ``rounds`` unrolled copies: the PairViewer
+    program's kernels 855 -> 647, `benchmarks/compile_profile.py`); inside it every selection is the non-final one
+    (its aux of the last round is dropped), which gives the same mask and count."""
     w, cnt, aux = select(R, t, rounds == 0)
-    for r in range(rounds):
-        last = r == rounds - 1
+    if rounds == 0:
+        return R, t, w, cnt
+
+    def one_round(_, carry):
+        R, t, w, cnt, aux = carry
         R2, t2, ok = fit(R, t, w, aux)
-        w2, cnt2, aux2 = select(R2, t2, last)
+        w2, cnt2, aux2 = select(R2, t2, False)
         take = ok & (cnt >= 6) & (cnt2 >= min_keep * cnt)
-        R, t = jnp.where(take, R2, R), jnp.where(take, t2, t)
-        w, cnt = jnp.where(take, w2, w), jnp.where(take, cnt2, cnt)
-        aux = None if last or aux is None else tuple(jnp.where(take, a, b) for a, b in zip(aux2, aux))
+        pick = lambda a, b: jnp.where(take, a, b)  # noqa: E731
+        return (pick(R2, R), pick(t2, t), pick(w2, w), pick(cnt2, cnt), jax.tree_util.tree_map(pick, aux2, aux))
+
+    R, t, w, cnt, _ = jax.lax.fori_loop(0, rounds, one_round, (R, t, w, cnt, aux))
     return R, t, w, cnt
 
 

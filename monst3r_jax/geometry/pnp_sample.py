@@ -46,8 +46,9 @@ def select_ranked(index: MaskIndex, ranks):
     Same result as ``searchsorted(cumsum(mask), ranks + 1)``; ranks >= the count give an in-range garbage
     index (callers gate on the count)."""
     nw = index.cum.shape[0]
-    # unrolled binary search: the default "scan" method is an XLA while loop (per-iteration dispatch on CPU)
-    wi = jnp.searchsorted(index.cum, ranks + 1, side="left", method="scan_unrolled")
+    # every query against every word: exact like the binary searches, and a small program (the unrolled search was
+    # ~1400 of the PairViewer program's ~10000 optimised instructions)
+    wi = jnp.searchsorted(index.cum, ranks + 1, side="left", method="compare_all")
     wi = jnp.clip(wi, 0, nw - 1)
     k = ranks - jnp.where(wi > 0, index.cum[wi - 1], 0)  # rank within the word
     word = index.words[wi]
@@ -74,15 +75,19 @@ def sample_masked(key, weights_mask, shape, index: MaskIndex | None = None):
 
 
 def distinct_ranks(key, n, k: int, shape):
-    """(shape + (k,)) int32 distinct ranks in [0, n) (requires n >= k; garbage but in range otherwise)."""
+    """(shape + (k,)) int32 distinct ranks in [0, n) (requires n >= k; garbage but in range otherwise).
+
+    Draw i is uniform over the n - i ranks not chosen yet: shifted past the chosen ones in increasing order.
+    A ``lax.fori_loop`` over the k draws (one traced draw instead of k copies of the PRNG: a smaller program)."""
     keys = jax.random.split(key, k)
-    out = []
-    for i in range(k):
+    unset = jnp.iinfo(jnp.int32).max  # sorts after every chosen rank and is never <= a draw: shifts nothing
+
+    def draw(i, out):
         r = jax.random.randint(keys[i], shape, 0, jnp.maximum(n - i, 1))
-        # shift past the already chosen ranks in increasing order -> uniform over the remaining ranks
-        if out:
-            prev = jnp.sort(jnp.stack(out, axis=-1), axis=-1)
-            for j in range(i):
-                r = r + (r >= prev[..., j])
-        out.append(r)
-    return jnp.minimum(jnp.stack(out, axis=-1), jnp.maximum(n - 1, 0))
+        prev = jnp.sort(out, axis=-1)  # the i chosen ranks in increasing order, then the unset slots
+        for j in range(k - 1):
+            r = r + (r >= prev[..., j])
+        return out.at[..., i].set(r)
+
+    out = jax.lax.fori_loop(0, k, draw, jnp.full(tuple(shape) + (k,), unset, jnp.int32))
+    return jnp.minimum(out, jnp.maximum(n - 1, 0))
