@@ -60,6 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.ndimage import map_coordinates
 
+from monst3r_jax.align.mask_votes import bucket_frames, finish_votes, traced_params, vote_params
 from monst3r_jax.geometry.egoflow import HIGHEST, ego_flow
 from monst3r_jax.geometry.median import masked_median_nonneg, masked_quantile_nonneg, otsu_log
 from monst3r_jax.geometry.motion import flow_error_map
@@ -160,24 +161,27 @@ def _sample(img, x, y):
     return map_coordinates(img, [y, x], order=1, mode="nearest")
 
 
-def map_scale(e, valid, floor, cfg: GlobalMaskConfig):
+def map_scale(e, valid, floor, cfg):
     """A map's static residual scale (before the floor): min(median, scale_ratio x quantile) of the valid e,
     and, where the valid residuals have two modes (Otsu's eta > ``cfg.bimodal``), at most the median of the
-    lower mode (the pixels that agree with the solved camera, however few)."""
-    s = masked_median_nonneg(e, valid)  # the errors are >= 0 (a norm, an abs)
-    if np.isfinite(cfg.scale_ratio):
-        s = jnp.minimum(s, cfg.scale_ratio * masked_quantile_nonneg(e, valid, cfg.scale_quantile))
-    if cfg.bimodal < 1:
+    lower mode (the pixels that agree with the solved camera, however few). ``cfg``: `mask_votes.VoteParams`
+    (traced numbers: the two optional rules are lax.conds, skipped at run time for inf / >= 1)."""
+    med = masked_median_nonneg(e, valid)  # the errors are >= 0 (a norm, an abs)
+    s = jax.lax.cond(jnp.isfinite(cfg.scale_ratio), lambda: jnp.minimum(
+        med, cfg.scale_ratio * masked_quantile_nonneg(e, valid, cfg.scale_quantile)), lambda: med)
+
+    def lower_mode(s):
         thr, eta = otsu_log(e, valid, floor)
         low = valid & (e <= thr)
         # only where the median itself is in the upper mode (it holds half the valid pixels or more): below
         # that, the quantile rule above already stays out of it and a second static mode must not lower the scale
-        two = (eta > cfg.bimodal) & (jnp.sum(low) > 0) & (masked_median_nonneg(e, valid) > thr)
-        s = jnp.where(two, jnp.minimum(s, masked_median_nonneg(e, low)), s)
-    return s
+        two = (eta > cfg.bimodal) & (jnp.sum(low) > 0) & (med > thr)
+        return jnp.where(two, jnp.minimum(s, masked_median_nonneg(e, low)), s)
+
+    return jax.lax.cond(cfg.bimodal < 1, lower_mode, lambda s: s, s)
 
 
-def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConfig):
+def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg):
     """One directed map (source n, target m); all (H, W) / (3, 3) / (4, 4) / (2, H, W).
 
     Returns (vote, valid, vote_any, inside) (H, W) bool: the FB-checked vote and validity, and the same
@@ -204,7 +208,7 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
     med_f = map_scale(e_flow, valid, cfg.min_flow_scale, cfg)
     med_d = map_scale(e_depth, valid, cfg.min_depth_scale, cfg)
     vote = e_flow > cfg.alpha * jnp.maximum(med_f, cfg.min_flow_scale)
-    if cfg.beta > 0:
+    if cfg.depth_cue:
         vote = vote | (e_depth > cfg.beta * jnp.maximum(med_d, cfg.min_depth_scale))
     enough = (n_ok >= cfg.min_valid) & (med_f <= cfg.max_flow_scale)
     valid = valid & enough
@@ -213,48 +217,27 @@ def _one_direction(D_n, D_m, K_n, K_m, T_n, T_m, f_nm, f_mn, cfg: GlobalMaskConf
 
 
 # persist: a new process loads its executable instead of tracing and lowering it again (monst3r_jax.aot)
-@functools.partial(tuned_jit, static_argnames=("cfg", "n_frames"), tuned=False, persist=True)
-def _chunk_votes(acc, geo, fij, fji, ids, w, cfg, n_frames):
-    """Accumulate one chunk of B edges into acc = 4 x (N, H, W): votes / valid maps, with and without FB check.
+@functools.partial(tuned_jit, static_argnames=("static",), tuned=False, persist=True)
+def _chunk_votes(acc, geo, fij, fji, ids, w, params, static):
+    """Accumulate one chunk of B edges into acc = 4 x (N', H, W): votes / valid maps, with and without FB check.
 
-    geo: `_vote_masks`' geometry arrays (global solution, or each pair's own PairViewer estimate); fij, fji
-    (E', 2, H, W) all flows; ids (5, B) int32: the chunk's rows of the flows, of the ``_a`` and the ``_b``
-    geometry, and its source frames i and j; w (2, B): the weights of the two directions.
+    geo: the chunk's rows of `_vote_masks`' geometry (D_i, D_j (B, H, W), K_i, K_j (B, 3, 3), T_i, T_j
+    (B, 4, 4)); fij, fji (B, 2, H, W) its flows; ids (2, B) int32 its source frames i and j; w (2, B): the
+    weights of the two directions; params, static: `mask_votes.vote_params` of the config. N' >= the frames
+    (`mask_votes.bucket_frames`): one program for every clip of that bucket and image size.
     """
-    e, ra, rb, ei, ej = ids
-    Di, Dj, Ki, Kj, Ti, Tj = (a[r] for a, r in zip(geo, (ra, rb) * 3))
-    fij, fji = fij[e].astype(jnp.float32), fji[e].astype(jnp.float32)
+    cfg = traced_params(params, static)
+    Di, Dj, Ki, Kj, Ti, Tj = geo
+    fij, fji = fij.astype(jnp.float32), fji.astype(jnp.float32)
     use_i, use_j = w
     one = jax.vmap(lambda a, b, c, d, e, f, g, h: _one_direction(a, b, c, d, e, f, g, h, cfg))
     out_i = one(Di, Dj, Ki, Kj, Ti, Tj, fij, fji)
     out_j = one(Dj, Di, Kj, Ki, Tj, Ti, fji, fij)
     wi = use_i[:, None, None]
     wj = use_j[:, None, None]
-    return tuple(a + jax.ops.segment_sum(x * wi, ei, n_frames) + jax.ops.segment_sum(y * wj, ej, n_frames)
+    n = acc[0].shape[0]
+    return tuple(a + jax.ops.segment_sum(x * wi, ids[0], n) + jax.ops.segment_sum(y * wj, ids[1], n)
                  for a, x, y in zip(acc, out_i, out_j))
-
-
-@functools.partial(jax.jit, static_argnames=("iters",))
-def _opening(m, iters: int):
-    """(N, H, W) bool 3x3 opening (iters erosions, then iters dilations); outside the image counts as
-    foreground for the erosion, so objects cut by the border are not eaten from it."""
-    x = m.astype(jnp.float32)
-    for op, init in [(jax.lax.min, 1.0)] * iters + [(jax.lax.max, 0.0)] * iters:
-        x = jax.lax.reduce_window(x, init, op, (1, 3, 3), (1, 1, 1), "SAME")
-    return x > 0.5
-
-
-def _window_counts(n: int, k: int) -> np.ndarray:
-    """(n,) number of in-range samples of a centred k-window (border normalisation of the box filter)."""
-    i = np.arange(n)
-    return (np.minimum(i + k // 2, n - 1) - np.maximum(i - k // 2, 0) + 1).astype(np.float32)
-
-
-@functools.partial(jax.jit, static_argnames=("k",))
-def _box_sum(x, k: int):
-    """(N, H, W) sum over a k x k window (zero padding)."""
-    pad = [(0, 0), (k // 2, k // 2), (k // 2, k // 2)]
-    return jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, k, k), (1, 1, 1), pad)
 
 
 def update_masks_global(c2w, K, depths, flow_ij, flow_ji, edges, init_masks=None,
@@ -293,45 +276,26 @@ def update_masks_global(c2w, K, depths, flow_ij, flow_ji, edges, init_masks=None
 def _vote_masks(idx, use_i, use_j, edges, fij, fji, geo, geo_rows, shape, init_masks, cfg) -> GlobalMasks:
     """Chunked accumulation over the edges idx. ``geo`` = (D_a, D_b (M, H, W), K_a, K_b (M, 3, 3), T_a, T_b
     (M, 4, 4)): the geometry the ego flows are built from; edge e's source-i side is row geo_rows[e, 0] of the
-    ``_a`` arrays, its source-j side row geo_rows[e, 1] of the ``_b`` arrays. Every array goes to the device
-    once; the chunks gather their rows inside the jitted program."""
-    N = shape[0]
-    acc = tuple(jnp.zeros(shape, jnp.float32) for _ in range(4))
-    geo = tuple(jnp.asarray(a, jnp.float32) for a in geo)
-    m = int(np.max(idx)) + 1  # the flows the maps use, in their stored dtype (float16 DIS flows stay half size)
-    fij, fji = jnp.asarray(fij[:m]), jnp.asarray(fji[:m])
-    rows = np.asarray(geo_rows, np.int32)
+    ``_a`` arrays, its source-j side row geo_rows[e, 1] of the ``_b`` arrays. Each chunk's rows and flows are
+    gathered on the host (the program's shapes do not depend on M or E: one program for both mask stages)."""
+    N, H, W = shape
+    acc = tuple(jnp.zeros((bucket_frames(N), H, W), jnp.float32) for _ in range(4))
+    geo = tuple(np.asarray(a, np.float32) for a in geo)
+    rows = np.asarray(geo_rows, np.int64)
+    params, static = vote_params(cfg)
     B = cfg.chunk
     for s in range(0, len(idx), B):
         sl = np.arange(s, s + B)
         real = sl < len(idx)
         sl = np.minimum(sl, len(idx) - 1)  # pad the last chunk (weight 0) so every chunk compiles once
         e = idx[sl]
-        ids = np.stack([e, rows[e, 0], rows[e, 1], edges[e, 0], edges[e, 1]]).astype(np.int32)  # (5, B)
+        rs = (rows[e, 0], rows[e, 1]) * 3  # the chunk's geometry rows, gathered here: the program sees (B, ...)
+        ids = np.stack([edges[e, 0], edges[e, 1]]).astype(np.int32)  # (2, B)
         w = np.stack([use_i[sl] & real, use_j[sl] & real]).astype(np.float32)  # (2, B)
-        acc = _chunk_votes(acc, geo, fij, fji, ids, w, cfg, N)
-    H, W = shape[1:]
-    counts = np.outer(_window_counts(H, cfg.smooth), _window_counts(W, cfg.smooth)) if cfg.smooth > 1 else None
-    glob, score, den = (np.asarray(a) for a in _finish_votes(acc, counts, cfg))
+        acc = _chunk_votes(acc, tuple(a[r] for a, r in zip(geo, rs)), fij[e], fji[e], ids, w, params, static)
+    glob, score, den = (a[:N] for a in finish_votes(acc, cfg))
     out = glob if init_masks is None else glob | init_masks
     return GlobalMasks(masks=out, global_masks=glob, score=score, n_valid=den)
-
-
-@functools.partial(tuned_jit, static_argnames=("cfg",), tuned=False, persist=True)
-def _finish_votes(acc, counts, cfg):
-    """Vote fractions -> (global masks, score, valid counts), (N, H, W) each; one program (eager, these ~15
-    ops would each be looked up and loaded in every new process)."""
-    num, den, num_any, den_any = acc
-    score = jnp.where(den > 0, num / jnp.maximum(den, 1.0), 0.0)
-    # no FB-consistent map at all: mostly fast movers (their flow is the hard part) and occlusions, so these
-    # pixels vote with every in-image map rather than being declared static (bench: +0.09 IoU on the first 8
-    # frames of room_orbit, -0.03 on street_walk)
-    score_any = jnp.where(den_any > 0, num_any / jnp.maximum(den_any, 1.0), 0.0)
-    score = jnp.where(den > 0, score, score_any)
-    if counts is not None:  # k x k mean, normalised by the in-image count at the borders
-        # (the counts are an argument: XLA would constant-fold a reduce_window over a constant, for minutes)
-        score = _box_sum(score, cfg.smooth) / counts
-    return _opening(score > cfg.vote, cfg.open_iters), score, den
 
 
 class PairGeometry(NamedTuple):

@@ -197,7 +197,7 @@ def test_bench_iou_room_orbit_8_frames():
 def test_opening_matches_scipy():
     from scipy import ndimage
 
-    from monst3r_jax.align.masks import _opening
+    from monst3r_jax.align.mask_votes import _opening
 
     m = np.random.default_rng(0).random((2, 30, 40)) > 0.4
     m[:, 10:20, 10:25] = True
@@ -224,8 +224,10 @@ def test_self_masks_from_precomputed_geometry_equal_the_one_call_path():
     fji = np.concatenate([fx["pv_flow_ji"], fx["pv_flow_ij"]])
     geo = pair_geometries(p1, c1, p2, c2, edges)
     pv = pair_viewer(*(a[None] for a in (p1, c1, p2, c2)), pnp="jax")
-    np.testing.assert_array_equal(geo.depth_i, np.asarray(pv.depth[:, 0]))
-    np.testing.assert_array_equal(geo.c2w_j, np.asarray(pv.c2w[:, 1]))
+    # a batch of 2 (the padded chunk) vs 1 vectorises the PnP's loops differently: measured 1 ulp (2e-7 on the
+    # pose, 5e-7 on depths ~3), so 4 ulp of tolerance
+    np.testing.assert_allclose(geo.depth_i, np.asarray(pv.depth[:, 0]), rtol=5e-7, atol=0)
+    np.testing.assert_allclose(geo.c2w_j, np.asarray(pv.c2w[:, 1]), rtol=0, atol=1e-6)
     one = robust_self_masks(p1, c1, p2, c2, edges, fij, fji, 2)
     two = robust_self_masks(p1, c1, p2, c2, edges, fij, fji, 2, geometry=geo)
     np.testing.assert_array_equal(one, two)
