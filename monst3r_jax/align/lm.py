@@ -62,8 +62,10 @@ from monst3r_jax.align.solution import LMHistory, Problem, Solution, Stop
 from monst3r_jax.jit import tuned_jit
 
 # LLVM -O1 for the two LM programs: compiles ~1.6x faster and runs no slower (the big fusions gain nothing from
-# -O2's extra passes); `benchmarks/align_lm.py`
-_LM_CPU = {"xla_backend_optimization_level": 1}
+# -O2's extra passes); `benchmarks/align_lm.py`. XLA:CPU's loop emitters instead of the MLIR fusion emitters: the
+# step's compile held ~450 MB above the process (the cold align's peak: room_orbit 1186 -> 852 MB) for ~20 % more
+# CPU per step; `benchmarks/compile_profile.py`, `benchmarks/align_e2e.py --cache cold`
+_LM_CPU = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 
 
 @dataclasses.dataclass(frozen=True)
