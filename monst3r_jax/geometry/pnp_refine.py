@@ -1,24 +1,21 @@
 """Pose refinement on inliers and reprojection scoring for PnP.
 
-Two costs, each with one normal-equation system: the pixel reprojection error (:func:`pixel_system`) and
-SQPnP's object-space error (:func:`object_system`, what cv2 refits its inliers with). Refiners:
-* :func:`refine_pose_gn`: a fixed number of damped Gauss-Newton (Levenberg-Marquardt) steps with the
-  analytic Jacobian and 6x6 normal equations (:func:`_damped_steps`; no while loop: cheap under vmap).
-* :func:`refine_inliers_gn`: pnp_ransac's default (pixel cost, rounds of refine_pose_gn steps on the current
-  inliers, each followed by their re-selection) with one fused pass per pose for the normal equations, the
-  cost and the inlier mask (:func:`pixel_system` with ``valid``).
-* :func:`refine_pose`: ``optimistix.least_squares`` with Gauss-Newton + normal-equation Cholesky on the same
-  residual function ``_residuals(y, args)``. Same optimum; a materialised Jacobian in a while loop, several
-  times slower on the CPU (`python benchmarks/pnp.py --kw "{'refine_solver': 'optimistix'}"`).
+Two costs, each with one normal-equation system: the pixel reprojection error (:func:`pixel_system`) and SQPnP's
+object-space error (:func:`object_system`, what cv2 refits its inliers with). Refiners:
+* :func:`refine_pose_gn`: a fixed number of damped Gauss-Newton (Levenberg-Marquardt) steps with the analytic
+  Jacobian and 6x6 normal equations (:func:`_damped_steps`; no while loop: cheap under vmap).
+* :func:`refine_inliers_gn`: pnp_ransac's default (pixel cost, rounds of refine_pose_gn steps on the current inliers,
+  each followed by their re-selection) with one fused pass per pose for the normal equations, the cost and the
+  inlier mask (:func:`pixel_system` with ``valid``).
+* :func:`refine_pose`: ``optimistix.least_squares`` with Gauss-Newton + normal-equation Cholesky on the same residual
+  function ``_residuals(y, args)``. Same optimum; a materialised Jacobian in a while loop, several times slower on
+  the CPU (`python benchmarks/pnp.py --kw "{'refine_solver': 'optimistix'}"`).
 Every refiner's rounds (refit on the inliers, re-selection, the keep rule) are :func:`refine_rounds`;
-:func:`refine_inliers` picks the refiner.
-
-Coordinates: world points are pre-normalised by the caller (centred, unit RMS radius), image points are
-normalised image coordinates ``m = (pixel - pp) / f``; the pose is world-to-camera ``c = R x + t``.
-Reprojection errors are reported in pixels (``f * |c_xy / c_z - m|``).
-
-Layout: points are **structure-of-arrays**, x (3, P) and m (2, P): elementwise work on (P, 3) arrays
-(minor dimension 3) is 10-50x slower on the CPU than on contiguous (P,) rows.
+:func:`refine_inliers` picks the refiner. Coordinates: world points are pre-normalised by the caller (centred, unit
+RMS radius), image points are normalised image coordinates ``m = (pixel - pp) / f``; the pose is world-to-camera
+``c = R x + t``. Reprojection errors are reported in pixels (``f * |c_xy / c_z - m|``). Layout: points are
+**structure-of-arrays**, x (3, P) and m (2, P): elementwise work on (P, 3) arrays (minor dimension 3) is 10-50x
+slower on the CPU than on contiguous (P,) rows.
 """
 
 from __future__ import annotations
@@ -311,12 +308,10 @@ def _finite_or(R, t, R0, t0):
 
 
 def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, cost: str = "pixel"):
-    """Fixed-step Levenberg-Marquardt with the analytic Jacobian (:func:`_damped_steps`).
-
-    Same arguments and return as :func:`refine_pose`. ``cost``: "pixel" minimises :func:`_residuals`
-    (pixel reprojection error), "object" the object-space error of :func:`_object_residuals` (SQPnP's,
-    i.e. what cv2 refits on the final inliers; it weights a point's angular error by its squared depth).
-    Each step linearises at the current pose."""
+    """Fixed-step Levenberg-Marquardt with the analytic Jacobian (:func:`_damped_steps`), each step linearised at
+    the current pose; arguments and return as :func:`refine_pose`. ``cost``: "pixel" minimises :func:`_residuals`
+    (pixel reprojection error), "object" the object-space error of :func:`_object_residuals` (SQPnP's, what cv2
+    refits the final inliers with; it weights a point's angular error by its squared depth)."""
     _check_cost(cost, "refine_pose_gn")
     system, value = _COSTS[cost]
     R, t = _damped_steps(R0, t0, value(R0, t0, x, m, w, f), jnp.asarray(damping, t0.dtype), steps,
@@ -328,15 +323,12 @@ def refine_pose_gn(R0, t0, x, m, w, f, steps: int = 8, damping: float = 1e-3, co
 def refine_rounds(R, t, fit, select, rounds: int, min_keep: float):
     """The rounds of every refiner: ``rounds`` x (a refit on the current inliers, their re-selection).
 
-    ``select(R, t, last)`` -> (inlier mask (K,) bool, count () int32, aux): aux is what the next refit may
-    reuse (None when ``last``, the final selection, or always); ``fit(R, t, mask, aux)`` -> (R2, t2, ok). A round
-    is kept when its fit is finite (``ok``), the round started with >= 6 inliers and it keeps at least
-    ``min_keep`` of them: cv2 keeps its refit unconditionally; requiring no lost inlier (min_keep 1) rejected
-    refits that only dropped a few near-threshold points. Returns (R, t, mask, count).
-
-    The rounds are a ``lax.fori_loop`` (one traced round instead of ``rounds`` unrolled copies: the PairViewer
-    program's kernels 855 -> 647, `benchmarks/compile_profile.py`); inside it every selection is the non-final one
-    (its aux of the last round is dropped), which gives the same mask and count."""
+    ``select(R, t, last)`` -> (inlier mask (K,) bool, count () int32, aux): aux is what the next refit may reuse
+    (None when ``last``, the final selection, or always); ``fit(R, t, mask, aux)`` -> (R2, t2, ok). A round is kept
+    when its fit is finite (``ok``), the round started with >= 6 inliers and it keeps at least ``min_keep`` of them
+    (cv2 keeps its refit unconditionally; min_keep 1 rejected refits that only dropped near-threshold points).
+    Returns (R, t, mask, count). The rounds are one ``lax.fori_loop`` (not ``rounds`` unrolled copies: PairViewer
+    kernels 855 -> 647, `benchmarks/compile_profile.py`); every selection inside it is the non-final one."""
     w, cnt, aux = select(R, t, rounds == 0)
     if rounds == 0:
         return R, t, w, cnt
