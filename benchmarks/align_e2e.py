@@ -41,6 +41,15 @@ def export(scene: str, work: pathlib.Path, frames: int | None) -> pathlib.Path:
     return out
 
 
+def time_v(stderr: str) -> dict:
+    """wall_s, cpu_s (user + system) and peak_rss_mb (MiB) from a ``/usr/bin/time -v`` report."""
+    m = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (?:(\d+):)?(\d+):([\d.]+)", stderr)
+    wall = int(m.group(1) or 0) * 3600 + int(m.group(2)) * 60 + float(m.group(3))
+    rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", stderr).group(1)) / 1024
+    cpu = sum(float(re.search(rf"{k} time \(seconds\): ([\d.]+)", stderr).group(1)) for k in ("User", "System"))
+    return dict(wall_s=wall, cpu_s=cpu, peak_rss_mb=rss)
+
+
 def timed_align(pairs: pathlib.Path, out: pathlib.Path, solver: str, cache: pathlib.Path, parity: bool = False) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ, MONST3R_JAX_CACHE=str(cache))
@@ -49,12 +58,9 @@ def timed_align(pairs: pathlib.Path, out: pathlib.Path, solver: str, cache: path
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"align failed ({r.returncode}):\n{r.stderr[-3000:]}")
-    err = r.stderr
-    m = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (?:(\d+):)?(\d+):([\d.]+)", err)
-    wall = (int(m.group(1) or 0) * 3600 + int(m.group(2)) * 60 + float(m.group(3)))
-    rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", err).group(1)) / 1024
-    stages = re.search(r"aligned .*", r.stdout + err)
-    return dict(wall_s=wall, peak_rss_mb=rss, summary=stages.group(0) if stages else "")
+    t = time_v(r.stderr)
+    stages = re.search(r"aligned .*", r.stdout + r.stderr)
+    return dict(wall_s=t["wall_s"], peak_rss_mb=t["peak_rss_mb"], summary=stages.group(0) if stages else "")
 
 
 def metrics(out: pathlib.Path, scene: str, frames: int | None) -> dict:

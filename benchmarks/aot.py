@@ -31,14 +31,13 @@ import hashlib
 import json
 import os
 import pathlib
-import re
 import shutil
 import statistics
 import subprocess
 import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from align_e2e import export  # noqa: E402
+from align_e2e import export, time_v  # noqa: E402
 
 # run inside each measured process: installs the mode, collects JAX's compile-pipeline durations, runs the CLI
 _CHILD = r"""
@@ -100,12 +99,8 @@ def run(mode: str, pairs: pathlib.Path, out: pathlib.Path, cache: pathlib.Path) 
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=pathlib.Path(__file__).resolve().parents[1])
     if r.returncode != 0:
         raise RuntimeError(f"{mode}: align failed ({r.returncode}):\n{r.stderr[-3000:]}")
-    m = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (?:(\d+):)?(\d+):([\d.]+)", r.stderr)
-    wall = int(m.group(1) or 0) * 3600 + int(m.group(2)) * 60 + float(m.group(3))
-    rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", r.stderr).group(1)) / 1024
-    cpu = sum(float(re.search(rf"{k} time \(seconds\): ([\d.]+)", r.stderr).group(1)) for k in ("User", "System"))
     child = json.loads(r.stdout.split("AOTBENCH ", 1)[1].splitlines()[0])
-    return dict(mode=mode, wall_s=wall, cpu_s=cpu, peak_rss_mb=rss, cli_s=child["cli_s"],
+    return dict(mode=mode, **time_v(r.stderr), cli_s=child["cli_s"],
                 jax_pipeline_s=child["jax_pipeline_s"],
                 digest=digest(out), load=os.getloadavg()[0])
 

@@ -19,13 +19,12 @@ import argparse
 import json
 import os
 import pathlib
-import re
 import shutil
 import subprocess
 import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from align_e2e import export  # noqa: E402
+from align_e2e import export, time_v  # noqa: E402
 
 _CHILD = r"""
 import json, resource, sys, time
@@ -61,12 +60,8 @@ def profile(pairs: pathlib.Path, out: pathlib.Path, solver: str, cache: pathlib.
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=root)
     if r.returncode != 0:
         raise RuntimeError(f"align failed ({r.returncode}):\n{r.stderr[-3000:]}")
-    m = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (?:(\d+):)?(\d+):([\d.]+)", r.stderr)
-    wall = int(m.group(1) or 0) * 3600 + int(m.group(2)) * 60 + float(m.group(3))
-    rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", r.stderr).group(1)) / 1024
-    cpu = sum(float(re.search(rf"{k} time \(seconds\): ([\d.]+)", r.stderr).group(1)) for k in ("User", "System"))
     rows = json.loads(r.stdout.split("COMPILEPROFILE ", 1)[1].splitlines()[0])
-    return dict(wall_s=wall, cpu_s=cpu, peak_rss_mb=rss, load=os.getloadavg(), programs=rows)
+    return dict(**time_v(r.stderr), load=os.getloadavg(), programs=rows)
 
 
 def main():
