@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.ndimage import map_coordinates
 
-from monst3r_jax.align.masks import directed_maps
+from monst3r_jax.align.masks import directed_maps, padded_chunks
 from monst3r_jax.geometry.egoflow import ego_flow
 from monst3r_jax.geometry.median import otsu_log
 from monst3r_jax.geometry.motion import check_symmetric_edges, flow_error_map
@@ -156,10 +156,7 @@ def large_mover_masks(flow_ij, flow_ji, edges, n_frames: int, geometry,
     acc = (jnp.zeros((n_frames, H, W), jnp.float32), jnp.zeros((n_frames, H, W), jnp.float32))
     twos = []
     B = cfg.chunk
-    for s in range(0, len(idx), B):
-        sl = np.arange(s, s + B)
-        real = sl < len(idx)
-        sl = np.minimum(sl, len(idx) - 1)  # pad the last chunk (weight 0) so every chunk compiles once
+    for sl, real in padded_chunks(len(idx), B):
         e = idx[sl]
         ids = np.stack([e, fwd[e, 0], fwd[e, 1]]).astype(np.int32)
         w = np.stack([use_i[sl] & real, use_j[sl] & real]).astype(np.float32)

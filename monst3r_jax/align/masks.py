@@ -129,6 +129,14 @@ def mask_iou(pred, gt) -> float:
     return float(np.logical_and(pred, gt).sum() / union) if union else 1.0
 
 
+def padded_chunks(n: int, size: int):
+    """Yields (rows (size,) int, real (size,) bool) covering range(n) in chunks of ``size``; the last chunk repeats
+    row n - 1 where ``real`` is False (weight it 0), so every chunk has one shape and compiles once."""
+    for s in range(0, n, size):
+        rows = np.arange(s, s + size)
+        yield np.minimum(rows, n - 1), rows < n
+
+
 def directed_maps(edges, n_frames: int, max_offset: int):
     """Which edges / directions vote.
 
@@ -284,10 +292,7 @@ def _vote_masks(idx, use_i, use_j, edges, fij, fji, geo, geo_rows, shape, init_m
     rows = np.asarray(geo_rows, np.int64)
     params, static = vote_params(cfg)
     B = cfg.chunk
-    for s in range(0, len(idx), B):
-        sl = np.arange(s, s + B)
-        real = sl < len(idx)
-        sl = np.minimum(sl, len(idx) - 1)  # pad the last chunk (weight 0) so every chunk compiles once
+    for sl, real in padded_chunks(len(idx), B):
         e = idx[sl]
         rs = (rows[e, 0], rows[e, 1]) * 3  # the chunk's geometry rows, gathered here: the program sees (B, ...)
         ids = np.stack([edges[e, 0], edges[e, 1]]).astype(np.int32)  # (2, B)
